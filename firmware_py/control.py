@@ -1,0 +1,426 @@
+"""The homing control law (paper section III), reproduced and hardened.
+
+`HomingController.step(t, estimate)` is called once per cycle with the newest tensor
+estimate and returns body velocities (v m/s, w rad/s) plus diagnostics. Pure and
+deterministic: the time is an argument, no clock, no I/O.
+
+Strategies (docs/control.md):
+* ``paper``: step 1 = decoupling law (15) (equivalent control + switching + pole
+  placement) on y = (T112 + T121, T212 + T221) tracking references (17) built from the
+  initial tensor, switching (latched) to the bounded law (16) with g(T) = T222 - T211 when
+  the scale-free |det(M) * T_N^m| < Th; step 2 (t > tau) = eq. (18).
+* ``aligned`` (default): bootstrap (a short bounded arc until the estimate is trustworthy
+  and phi1 is determined) -> align (rotate in place until the target is straight ahead)
+  -> position (step 1 on the outputs rotated into the initial view's target frame,
+  references from the tensor at that moment) -> orientation (w = -k_w * heading, any
+  heading up to +-180 deg, heading = atan2 from the tensor) -> done.
+
+Departures from the printed paper, each configurable and tested (docs/control.md): M from
+eq. (7) (lower-left +sin(phi1)/T_N, not the printed minus), scale-free switching test,
+T_N^m in M replaced by the gain `metric_normaliser`, optional boundary layer sat(s/eps),
+a heading law instead of eq. (18) when |phi2| is near or above 90 deg.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from firmware_py import tensor_pose
+from firmware_py.tensor import TensorError, TensorEstimate, normalize
+
+__all__ = ["ControllerConfig", "ControlOutput", "HomingController", "LAW_CODES",
+           "decoupling_matrix"]
+
+#: Numeric code of each law, as reported in `ControlOutput.diagnostics["law"]`.
+LAW_CODES = {"none": 0.0, "bootstrap": 1.0, "align": 2.0, "decoupling": 3.0, "bounded": 4.0,
+             "eq18": 5.0, "heading": 6.0, "done": 7.0}
+
+
+class ControllerConfig(BaseModel):
+    """The homing law (config section `controller`). Gains default to the paper's
+    (section V): tau = 100 s, Th = 0.04, k1 = 0.5, k2 = 2, ksm1 = 0.02, ksm2 = 0.01,
+    k_w = 0.4, M = 0.1, N = 0.05. Units: s, m, m/s, rad/s, deg where named."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    strategy: Literal["aligned", "paper"] = "aligned"
+    tau: float = Field(100.0, gt=0.0)
+    """Duration of the position step (references 17), s."""
+    th: float = Field(0.04, gt=0.0)
+    """Switch threshold Th on the scale-free |det(M) * metric_normaliser|."""
+    switch_test: Literal["scale_free", "printed"] = "scale_free"
+    """`printed` compares the raw |det(M)| (carries 1/T_N^m) with Th, as printed (fails)."""
+    k1: float = Field(0.5, ge=0.0)
+    k2: float = Field(2.0, ge=0.0)
+    ksm1: float = Field(0.02, gt=0.0)
+    ksm2: float = Field(0.01, gt=0.0)
+    k_w: float = Field(0.4, gt=0.0)
+    """Orientation gain (eq. 18 and the heading law), 1/s."""
+    bounded_v: float = Field(0.1, gt=0.0)
+    """Gain M of the bounded law (16), m/s."""
+    bounded_w: float = Field(0.05, gt=0.0)
+    """Gain N of the bounded law (16), rad/s."""
+    metric_normaliser: float = Field(10.0, gt=0.0)
+    """T_N^m in M (m): unknown from images, so a gain; 5..40 works for scenes 10-20 m away."""
+    normalisation: Literal["auto", "paper", "geometric"] = "auto"
+    """How the estimate is scaled: `paper` T / sqrt(T121^2 + T212^2) (tensor.normalize),
+    `geometric` T / |t1| (constant along the run, needs phi1); auto: paper for the paper
+    strategy, geometric for aligned."""
+    m21_sign: Literal["derived", "printed"] = "derived"
+    """Lower-left entry of M: +sin(phi1)/T_N from eq. (7), or the printed minus (eq. 9)."""
+    boundary_layer: float | None = Field(None, ge=0.0)
+    """eps of sat(s/eps) replacing every sign(); 0 = pure sign; None = 0 for the paper
+    strategy, `default_boundary_layer` for aligned."""
+    default_boundary_layer: float = Field(0.001, ge=0.0)
+    phi1_mode: Literal["known", "zero", "estimated"] = "estimated"
+    """phi1: given to the controller (`known`), fixed to 0 (Table I, 2nd half), or from the
+    tensor (tensor_pose) once the baseline determines it. A phi1 given to the
+    constructor always means `known`."""
+    bootstrap_speed: float = Field(0.1, ge=0.0, le=1.0)
+    """Forward speed of the bootstrap arc, m/s."""
+    bootstrap_turn_rate: float = Field(0.05, ge=-1.0, le=1.0)
+    """Turn rate of the bootstrap arc (avoids a baseline collinear with the target), rad/s."""
+    bootstrap_min_duration: float = Field(0.0, ge=0.0)
+    bootstrap_max_duration: float = Field(15.0, gt=0.0)
+    """After this long without a usable estimate the bootstrap stops (zero, valid=False), s."""
+    bootstrap_min_conditioning: float = Field(0.02, ge=0.0)
+    """phi1 estimation waits for tensor_pose.conditioning >= this (0 at the start)."""
+    align_gain: float = Field(1.0, gt=0.0)
+    """w = -align_gain * target bearing, 1/s."""
+    align_tolerance_deg: float = Field(0.02, gt=0.0)
+    align_timeout: float = Field(60.0, gt=0.0)
+    """Align gives up (proceeds to position) after this long, s."""
+    heading_rate_max: float = Field(0.4, gt=0.0)
+    """Saturation of the align and heading laws, rad/s."""
+    heading_switch_deg: float = Field(75.0, gt=0.0, lt=90.0)
+    """paper strategy: eq. (18) only when |phi2| < this, else the heading law (no 180 trap)."""
+    done_tolerance_deg: float = Field(0.005, gt=0.0)
+    """Orientation ends when |heading| < this, deg."""
+    orientation_timeout: float = Field(120.0, gt=0.0)
+    """Orientation ends (done) after this long whatever the heading, s."""
+    max_linear_velocity: float = Field(1.0, gt=0.0)
+    max_angular_velocity: float = Field(1.5, gt=0.0)
+
+
+@dataclass
+class ControlOutput:
+    """One cycle's command. valid=False means "command zero" (v = w = 0)."""
+
+    v: float
+    w: float
+    phase: str
+    done: bool
+    valid: bool
+    diagnostics: dict[str, float] = field(default_factory=dict)
+    law: str = "none"
+
+
+def decoupling_matrix(T, phi1: float, normaliser: float, m21_sign: str = "derived"
+                      ) -> np.ndarray:
+    """M(T, phi1) of e' = M (v, w) - yd' for y = (T112 + T121, T212 + T221), from eq. (7):
+    [[-cos(phi1)/T_N, T122 - T111], [+sin(phi1)/T_N, T222 - T211]] (T normalised, T_N in m).
+    m21_sign='printed' gives eq. (9)'s -sin(phi1)/T_N."""
+    t = np.asarray(T, dtype=float).reshape(8)
+    s = 1.0 if m21_sign == "derived" else -1.0
+    return np.array([[-math.cos(phi1) / normaliser, t[3] - t[0]],
+                     [s * math.sin(phi1) / normaliser, t[7] - t[4]]])
+
+
+def _sat(x: float, eps: float) -> float:
+    """sat(x / eps), or sign(x) when eps == 0."""
+    if eps > 0.0:
+        return max(-1.0, min(1.0, x / eps))
+    return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)
+
+
+def _clip(x: float, lim: float) -> float:
+    return max(-lim, min(lim, x))
+
+
+def _wrap(a: float) -> float:
+    return math.pi - (math.pi - a) % (2.0 * math.pi)
+
+
+class HomingController:
+    """Stateful homing law; see the module docstring. Never raises on bad estimates."""
+
+    def __init__(self, config: ControllerConfig | None = None, phi1: float | None = None):
+        self.config = config or ControllerConfig()
+        if phi1 is not None:
+            phi1 = float(phi1)
+            if not math.isfinite(phi1):
+                raise ValueError("phi1 must be finite (rad)")
+        elif self.config.phi1_mode == "known":
+            raise ValueError("phi1_mode 'known' needs phi1 (rad)")
+        self._phi1_given = phi1
+        c = self.config
+        self._eps = (c.boundary_layer if c.boundary_layer is not None else
+                     (0.0 if c.strategy == "paper" else c.default_boundary_layer))
+        self._norm_mode = (c.normalisation if c.normalisation != "auto" else
+                           ("paper" if c.strategy == "paper" else "geometric"))
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Back to the start of a run (bootstrap / step 1 not yet initialised)."""
+        self.phase = "bootstrap" if self.config.strategy == "aligned" else "position"
+        self._t0: float | None = None          # first step time
+        self._t_phase = 0.0                    # start time of the current phase
+        self._prev_unit: np.ndarray | None = None   # previous oriented unit tensor (sign)
+        self._prev: np.ndarray | None = None   # previous normalised tensor
+        self._phi1: float | None = (self._phi1_given if self._phi1_given is not None else
+                                    (0.0 if self.config.phi1_mode == "zero" else None))
+        self._phi1_latched = self._phi1_given is not None or self.config.phi1_mode == "zero"
+        self._t1: tuple[float, float] | None = None   # target in view 1, unit, right sign
+        self._y_ini: tuple[float, float] | None = None
+        self._bounded = False
+        self._t_switch: float | None = None
+        self._done = False
+        self._last_t: float | None = None
+
+    @property
+    def phi1(self) -> float | None:
+        """phi1 used by the law, rad (None until determined)."""
+        return self._phi1
+
+    @property
+    def switch_time(self) -> float | None:
+        """Time (s, controller clock) of the switch to the bounded law, or None."""
+        return self._t_switch
+
+    # ------------------------------------------------------------------ helpers
+    def _invalid(self, reason: str, **diag: float) -> ControlOutput:
+        d = {"invalid_" + reason: 1.0, "law": 0.0}
+        d.update(diag)
+        return ControlOutput(0.0, 0.0, self.phase, self._done, False, d, "none")
+
+    def _out(self, v: float, w: float, law: str, diag: dict[str, float]) -> ControlOutput:
+        c = self.config
+        if not (math.isfinite(v) and math.isfinite(w)):
+            return self._invalid("nonfinite_command", **diag)
+        v = _clip(v, c.max_linear_velocity)
+        w = _clip(w, c.max_angular_velocity)
+        diag["law"] = LAW_CODES[law]
+        return ControlOutput(float(v), float(w), self.phase, self._done, True, diag, law)
+
+    def _oriented_unit(self, estimate: TensorEstimate) -> np.ndarray:
+        """Unit tensor with the physically right sign: `orient` at the start, continuity after."""
+        t = np.asarray(estimate.tensor, dtype=float).reshape(2, 2, 2)
+        t = t / math.sqrt(sum(e * e for e in t.ravel().tolist()))
+        if self._prev_unit is None:
+            if not estimate.sign_known:
+                t = tensor_pose.orient(estimate, phi1=self._phi1)
+                t = t / float(np.linalg.norm(t))
+        elif float(np.vdot(t, self._prev_unit)) < 0.0:
+            t = -t
+        return t
+
+    def _normalised(self, unit: np.ndarray) -> tuple[np.ndarray, float]:
+        """Scale the oriented unit tensor; returns (T, normaliser)."""
+        if self._norm_mode == "paper":
+            tn = normalize(unit, self._prev)
+            return tn, float(np.linalg.norm(unit) / np.linalg.norm(tn))
+        phi1 = self._phi1 if self._phi1 is not None else 0.0
+        mu, p, q = tensor_pose.complex_parts(unit)
+        z = complex(math.cos(2 * phi1), math.sin(2 * phi1)) * mu
+        a, b = p + z, q - 1j * z
+        nrm = 0.5 * math.sqrt(abs(a) ** 2 + abs(b) ** 2)
+        if not nrm > 1e-12:
+            raise TensorError("geometric normaliser |t1| vanishes")
+        return unit / nrm, nrm
+
+    def _heading(self, T: np.ndarray) -> float:
+        """phi2 (rad, any value in (-pi, pi]) from the tensor and the memorised t1:
+        arg(tz1 A + tx1 B) with A = tz1 e^{i phi2}, B = tx1 e^{i phi2}."""
+        phi1 = self._phi1 or 0.0
+        mu, p, q = tensor_pose.complex_parts(T)
+        z = complex(math.cos(2 * phi1), math.sin(2 * phi1)) * mu
+        a, b = (p + z) / 2.0, (q - 1j * z) / 2.0
+        tx1, tz1 = self._t1
+        h = tz1 * a + tx1 * b
+        return math.atan2(h.imag, h.real)
+
+    def _target_xz(self, T: np.ndarray) -> tuple[float, float]:
+        """(tx2, tz2) in the normalised units: e^{i phi1} mu."""
+        phi1 = self._phi1 or 0.0
+        t = T.reshape(8).tolist()
+        mu = complex(t[1] + t[2], t[0] - t[3])
+        r = complex(math.cos(phi1), math.sin(phi1)) * mu
+        return r.imag, r.real
+
+    def _init_geometry(self, estimate: TensorEstimate, T: np.ndarray) -> None:
+        """Memorise t1 (target in the initial view, unit, right sign)."""
+        g = tensor_pose.recover_geometry(
+            TensorEstimate(tensor=T / np.linalg.norm(T), inliers=estimate.inliers,
+                           residuals_rad=estimate.residuals_rad, trustworthy=True,
+                           degeneracy=estimate.degeneracy, theta1=estimate.theta1,
+                           theta2=estimate.theta2, theta3=estimate.theta3, sign_known=True),
+            phi1=self._phi1)
+        self._t1 = g.t1
+
+    def _try_estimate_phi1(self, estimate: TensorEstimate, unit: np.ndarray) -> bool:
+        if self._phi1_latched:
+            return True
+        cond = tensor_pose.conditioning(unit)
+        if cond < self.config.bootstrap_min_conditioning:
+            return False
+        g = tensor_pose.recover_geometry(
+            TensorEstimate(tensor=unit, inliers=estimate.inliers,
+                           residuals_rad=estimate.residuals_rad, trustworthy=True,
+                           degeneracy=estimate.degeneracy, theta1=estimate.theta1,
+                           theta2=estimate.theta2, theta3=estimate.theta3, sign_known=True))
+        self._phi1 = g.phi1
+        self._phi1_latched = True
+        return True
+
+    # ------------------------------------------------------------------ step
+    def step(self, t: float, estimate: TensorEstimate | None) -> ControlOutput:
+        """One control cycle at time t (s) with the newest estimate (None = none this cycle)."""
+        try:
+            t = float(t)
+        except (TypeError, ValueError):
+            return self._invalid("time")
+        if not math.isfinite(t) or (self._last_t is not None and t < self._last_t):
+            return self._invalid("time")
+        if self._done:
+            self._last_t = t
+            return ControlOutput(0.0, 0.0, "done", True, True, {"law": LAW_CODES["done"]},
+                                 "done")
+        if estimate is None or not isinstance(estimate, TensorEstimate):
+            return self._invalid("no_estimate")
+        try:
+            raw = np.asarray(estimate.tensor, dtype=float).reshape(-1).tolist()
+            ok = len(raw) == 8 and all(math.isfinite(e) for e in raw) and any(raw)
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            return self._invalid("nonfinite_tensor")
+        self._last_t = t
+        if self._t0 is None:
+            self._t0 = t
+            self._t_phase = t
+        try:
+            if self.phase == "bootstrap":
+                return self._bootstrap(t, estimate)
+            if not estimate.trustworthy:
+                return self._invalid("untrustworthy")
+            unit = self._oriented_unit(estimate)
+            if self.config.strategy == "paper" and not self._phi1_latched:
+                self._try_estimate_phi1(estimate, unit)
+            T, nrm = self._normalised(unit)
+            if self._y_ini is None and self.config.strategy == "paper":
+                self._start_position(t, estimate, T)
+            self._prev_unit, self._prev = unit, T
+            if self.phase == "align":
+                return self._align(t, T, nrm)
+            if self.phase == "position":
+                return self._position(t, T, nrm)
+            return self._orientation(t, T, nrm)
+        except (TensorError, ValueError, ZeroDivisionError, FloatingPointError) as exc:
+            return self._invalid("geometry", error=float(len(str(exc)) > 0))
+
+    # ------------------------------------------------------------------ phases
+    def _bootstrap(self, t: float, estimate: TensorEstimate) -> ControlOutput:
+        c = self.config
+        elapsed = t - self._t_phase
+        diag = {"bootstrap_elapsed": elapsed}
+        ready = estimate.trustworthy and elapsed >= c.bootstrap_min_duration
+        if ready:
+            unit = self._oriented_unit(estimate)
+            if self._try_estimate_phi1(estimate, unit):
+                T, nrm = self._normalised(unit)
+                self._init_geometry(estimate, T)
+                self._prev_unit, self._prev = unit, T
+                self.phase, self._t_phase = "align", t
+                return self._align(t, T, nrm)
+        if elapsed >= c.bootstrap_max_duration:
+            return self._invalid("bootstrap_timeout", **diag)
+        diag["conditioning"] = tensor_pose.conditioning(estimate.tensor)
+        return self._out(c.bootstrap_speed, c.bootstrap_turn_rate, "bootstrap", diag)
+
+    def _align(self, t: float, T: np.ndarray, nrm: float) -> ControlOutput:
+        c = self.config
+        tx, tz = self._target_xz(T)
+        beta = math.atan2(tx, tz)
+        diag = {"target_bearing": beta, "phi1": self._phi1 or 0.0, "normaliser": nrm}
+        if abs(beta) < math.radians(c.align_tolerance_deg) or t - self._t_phase > c.align_timeout:
+            self._start_position(t, None, T)
+            return self._position(t, T, nrm)
+        return self._out(0.0, -_clip(c.align_gain * beta, c.heading_rate_max), "align", diag)
+
+    def _outputs(self, T: np.ndarray) -> tuple[float, float]:
+        t = T.reshape(8).tolist()
+        if self.config.strategy == "paper":
+            return t[1] + t[2], t[5] + t[6]
+        tx, tz = self._target_xz(T)   # aligned: outputs rotated into the phi1 = 0 frame
+        return tz, tx
+
+    def _start_position(self, t: float, estimate: TensorEstimate | None, T: np.ndarray) -> None:
+        if self._t1 is None:
+            self._init_geometry(estimate, T) if estimate is not None else None
+        self._y_ini = self._outputs(T)
+        self.phase, self._t_phase = "position", t
+        self._bounded = False
+
+    def _position(self, t: float, T: np.ndarray, nrm: float) -> ControlOutput:
+        c = self.config
+        tp = t - self._t_phase
+        if tp > c.tau:
+            self.phase, self._t_phase = "orientation", t
+            return self._orientation(t, T, nrm)
+        e = T.reshape(8).tolist()
+        y1, y2 = self._outputs(T)
+        k = 0.5 * (1.0 + math.cos(math.pi * tp / c.tau))
+        kd = -0.5 * math.pi / c.tau * math.sin(math.pi * tp / c.tau)
+        yd1, yd2 = self._y_ini[0] * k, self._y_ini[1] * k
+        dyd1, dyd2 = self._y_ini[0] * kd, self._y_ini[1] * kd
+        s1, s2 = y1 - yd1, y2 - yd2
+        g = c.metric_normaliser
+        if c.strategy == "paper":
+            phi1 = self._phi1 or 0.0
+            sgn = 1.0 if c.m21_sign == "derived" else -1.0
+            m11, m12 = -math.cos(phi1) / g, e[3] - e[0]
+            m21, m22 = sgn * math.sin(phi1) / g, e[7] - e[4]
+        else:                                   # virtual phi1 = 0 frame: y = (tz2, tx2)/N
+            m11, m12, m21, m22 = -1.0 / g, -y2, 0.0, y1
+        det = m11 * m22 - m12 * m21
+        det_test = det * g if c.switch_test == "scale_free" else det
+        eps = self._eps
+        diag = {"y1": y1, "y2": y2, "yd1": yd1, "yd2": yd2, "s1": s1, "s2": s2,
+                "det": det, "det_scale_free": det * g, "V": 0.5 * (s1 * s1 + s2 * s2),
+                "phi1": self._phi1 or 0.0, "normaliser": nrm}
+        if not self._bounded and abs(det_test) < c.th:
+            self._bounded = True
+            self._t_switch = t
+        if self._bounded:
+            v = c.bounded_v * _sat(s1, eps)
+            w = -c.bounded_w * _sat(s2, eps) * ((m22 > 0.0) - (m22 < 0.0))
+            return self._out(v, w, "bounded", diag)
+        u1 = dyd1 - c.ksm1 * _sat(s1, eps) - c.k1 * s1
+        u2 = dyd2 - c.ksm2 * _sat(s2, eps) - c.k2 * s2
+        v = (m22 * u1 - m12 * u2) / det
+        w = (-m21 * u1 + m11 * u2) / det
+        return self._out(v, w, "decoupling", diag)
+
+    def _orientation(self, t: float, T: np.ndarray, nrm: float) -> ControlOutput:
+        c = self.config
+        heading = self._heading(T)
+        diag = {"heading": heading, "phi1": self._phi1 or 0.0, "normaliser": nrm}
+        tol = math.radians(c.done_tolerance_deg)
+        e = T.reshape(8).tolist()
+        settled = abs(heading) < tol
+        if c.strategy == "paper" and e[1] != 0.0:   # eq. (18) settles T122 / T112, not phi2
+            settled = settled or (abs(heading) < 0.5 * math.pi and abs(e[3] / e[1]) < tol)
+        if settled or t - self._t_phase > c.orientation_timeout:
+            self._done = True
+            self.phase = "done"
+            return self._out(0.0, 0.0, "done", diag)
+        if c.strategy == "paper" and abs(heading) < math.radians(c.heading_switch_deg) \
+                and e[1] != 0.0:
+            return self._out(0.0, c.k_w * e[3] / e[1], "eq18", diag)
+        return self._out(0.0, -_clip(c.k_w * heading, c.heading_rate_max), "heading", diag)
