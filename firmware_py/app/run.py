@@ -1,0 +1,230 @@
+"""`tt1d run --config FILE`: the deployment entry point (a foreground daemon).
+
+* validates the configuration first (exit 2 on any problem, nothing moves);
+* logs to stderr; under systemd (``JOURNAL_STREAM`` set) each line carries a
+  ``<N>`` syslog priority prefix that journald understands and no timestamp (journald
+  adds its own); elsewhere lines carry a timestamp;
+* one instance at a time: an exclusive non-blocking ``flock`` on ``logging.lock_file``
+  (a second instance exits 1 and says who holds it);
+* SIGINT / SIGTERM: the next cycle sends zero, the base is stopped, the run record is
+  closed, exit 0; SIGUSR1: e-stop (latched fault, exit 1);
+* exit codes: 0 done or stopped by a signal, 1 fault or error, 2 bad configuration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import fcntl
+import logging
+import os
+import signal
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+log = logging.getLogger("tt1d.run")
+
+_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
+             logging.CRITICAL: 2}
+
+
+class JournaldFormatter(logging.Formatter):
+    """``<priority>logger: message`` (sd-daemon(3) prefixes; journald adds the time)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        prio = _PRIORITY.get(record.levelno, 6)
+        text = super().format(record)
+        return "\n".join(f"<{prio}>{line}" for line in text.splitlines() or [""])
+
+
+def setup_logging(level: str = "INFO", journald: bool | None = None) -> None:
+    """Log to stderr (journald format when ``journald`` or when JOURNAL_STREAM is set)."""
+    if journald is None:
+        journald = bool(os.environ.get("JOURNAL_STREAM"))
+    handler = logging.StreamHandler(sys.stderr)
+    if journald:
+        handler.setFormatter(JournaldFormatter("%(name)s: %(message)s"))
+    else:
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    for h in list(root.handlers):
+        root.removeHandler(h)
+    root.addHandler(handler)
+    root.setLevel(getattr(logging, level))
+
+
+class InstanceLock:
+    """Exclusive, non-blocking flock on a file; released when the process ends."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self._fd: int | None = None
+
+    def acquire(self) -> None:
+        """Raises RuntimeError if another process holds the lock."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            try:
+                holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
+            finally:
+                os.close(fd)
+            raise RuntimeError(f"another tt1d run holds {self.path} (pid {holder})") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            try:
+                fcntl.flock(self._fd, fcntl.LOCK_UN)
+            finally:
+                os.close(self._fd)
+                self._fd = None
+
+    def __enter__(self):
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
+
+
+@dataclass
+class Built:
+    loop: object
+    transport: object
+    record: object | None
+
+
+def make_clock(cfg):
+    """The loop clock: real monotonic, or scaled (sim with loop.time_scale != 1)."""
+    from firmware_py.clock import MonotonicClock, ScaledClock
+
+    if cfg.loop.time_scale != 1.0:
+        return ScaledClock(cfg.loop.time_scale, spin_s=cfg.loop.spin_s)
+    return MonotonicClock(cfg.loop.spin_s)
+
+
+def build_loop(cfg, *, clock=None, record: bool | None = None, config_dump: dict | None = None,
+               record_threaded: bool = True) -> Built:
+    """Everything of a run from a validated config: transport, controller, supervisor,
+    estimator, run record, e-stop file input, and the `FirmwareLoop` tying them together."""
+    from drivers.factory import build_transport
+    from firmware_py.config import resolved
+    from firmware_py.control import HomingController
+    from firmware_py.loop import FirmwareLoop, make_estimator
+    from firmware_py.records import RunRecord
+    from firmware_py.supervisor import Supervisor
+
+    clock = clock or make_clock(cfg)
+    transport = build_transport(cfg, clock)
+    phi1 = transport.phi1 if cfg.controller.phi1_mode == "known" else None
+    controller = HomingController(cfg.controller, phi1=phi1)
+    supervisor = Supervisor(cfg.robot, cfg.supervisor, max_frame_age=cfg.loop.max_frame_age)
+    estimator = transport.estimator or make_estimator(cfg.estimation, transport.rng)
+    rec = None
+    if cfg.logging.record if record is None else record:
+        rec = RunRecord.create(cfg.logging.root_dir, config_dump or resolved(cfg),
+                               flush_interval=cfg.logging.flush_interval,
+                               threaded=record_threaded)
+    estops = []
+    if cfg.supervisor.estop_file:
+        path = Path(cfg.supervisor.estop_file)
+        estops.append(lambda: f"e-stop file {path} exists" if path.exists() else None)
+    loop = FirmwareLoop(config=cfg.loop, supervisor=supervisor, controller=controller,
+                        driver=transport.driver, source=transport.source,
+                        target=transport.target, clock=clock, estimator=estimator,
+                        record=rec, estops=estops)
+    return Built(loop=loop, transport=transport, record=rec)
+
+
+def _set_realtime(priority: int | None) -> None:
+    if priority is None:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        log.info("SCHED_FIFO priority %d", priority)
+    except (OSError, AttributeError) as exc:
+        log.warning("cannot set SCHED_FIFO priority %d: %s (running unprivileged)",
+                    priority, exc)
+
+
+def run_main(args) -> int:
+    from firmware_py.config import ConfigError, load_config
+
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        print(str(exc), file=sys.stderr)
+        return 2
+    if args.run_root:
+        cfg.logging.root_dir = args.run_root
+    setup_logging(cfg.logging.level, journald=args.journald)
+    lock = InstanceLock(cfg.logging.lock_file)
+    try:
+        lock.acquire()
+    except (RuntimeError, OSError) as exc:
+        log.error("%s", exc)
+        return 1
+    built = None
+    old_handlers = {}
+    try:
+        try:
+            built = build_loop(cfg)
+        except Exception as exc:  # noqa: BLE001 - config files that point at broken things
+            from firmware_py.config import ConfigError as _CE
+            if isinstance(exc, _CE):
+                print(str(exc), file=sys.stderr)
+                return 2
+            log.error("cannot start: %s: %s", type(exc).__name__, exc)
+            return 1
+        loop = built.loop
+
+        def on_stop(signum, _frame):
+            loop.request_stop(signal.Signals(signum).name)
+
+        def on_estop(signum, _frame):
+            loop.trigger_estop(f"{signal.Signals(signum).name} e-stop")
+
+        for sig, fn in ((signal.SIGINT, on_stop), (signal.SIGTERM, on_stop),
+                        (signal.SIGUSR1, on_estop)):
+            old_handlers[sig] = signal.signal(sig, fn)
+        _set_realtime(cfg.loop.realtime_priority)
+        where = built.record.path if built.record is not None else "(not recorded)"
+        log.info("run starting: transport %s, %g Hz, record %s", cfg.transport.kind,
+                 cfg.loop.rate_hz, where)
+        result = loop.run(max_cycles=args.max_cycles)
+        log.info("run ended: %s (final phase %s)%s", result.result, result.final_phase,
+                 f", fault: {result.fault}" if result.fault else "")
+        t = result.timing
+        log.info("timing: %d cycles, jitter p99 %.3f ms, compute p99 %.3f ms, %d overruns",
+                 result.cycles, t["jitter"]["p99_ms"], t["compute"]["p99_ms"], result.overruns)
+        if built.transport.truth is not None:
+            x, z, phi = built.transport.truth()
+            log.info("simulated final pose: x %.4f m, z %.4f m, phi %.3f deg", x, z,
+                     phi * 57.29577951308232)
+        return result.exit_code
+    finally:
+        for sig, old in old_handlers.items():
+            signal.signal(sig, old)
+        if built is not None:
+            built.transport.close()
+        lock.release()
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("run", help="run the homing firmware (foreground daemon)",
+                              description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="YAML configuration (default: the embedded config/default.yaml)")
+    p.add_argument("--run-root", metavar="DIR", default=None,
+                   help="override logging.root_dir (where run records go)")
+    p.add_argument("--max-cycles", type=int, default=None, metavar="N",
+                   help="stop after N cycles (testing)")
+    p.add_argument("--journald", action=argparse.BooleanOptionalAction, default=None,
+                   help="journald log format (default: when JOURNAL_STREAM is set)")
+    p.set_defaults(func=run_main)

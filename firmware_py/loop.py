@@ -1,0 +1,639 @@
+"""The fixed-rate firmware loop: bearing frame -> estimate -> controller -> supervisor ->
+base driver, one cycle per period, each cycle recorded.
+
+Timing: cycles are due on absolute deadlines ``t0 + k / rate_hz`` of the injected clock
+(`firmware_py.clock`), so the schedule never drifts. Per cycle the loop measures the
+wake-up jitter (wake time - deadline), the compute time (end - wake) and whether the
+cycle overran (it ended after the next deadline). After an overrun the loop skips to
+the next deadline still in the future: the grid does not slip; the skipped deadlines
+are counted (``missed_deadlines``) and the overrun is logged as an event.
+
+Deterministic stepping: `FirmwareLoop.run_cycle(now, deadline)` runs exactly one cycle
+at time ``now`` (tests drive it with a `SimClock`); `FirmwareLoop.run` sleeps until each
+deadline and calls it until the run is finished (done, fault or stop request).
+
+Per cycle (see docs/runtime.md):
+1. poll the bearing source (newest frame), the base driver (feedback) and the e-stop
+   inputs; a stop request (SIGINT/SIGTERM) turns into hold + zero and ends the run;
+2. arming: ``driver.arm(now)`` until the base is ready, then the first frame with at
+   least ``min_triplets`` features shared with the target view becomes the initial
+   view (view 1) and the run enters bootstrap;
+3. on every new frame: triplets (initial, current, target) -> `estimate_tensor`;
+4. `Supervisor.assess` -> run / hold / fault; when running, the controller steps
+   (through `Supervisor.step_controller`) and its phase drives the phase machine;
+5. `Supervisor.filter` limits the command; it goes to ``driver.send_velocity`` every
+   cycle after arming (zeros included: they feed the base's command watchdog);
+6. the cycle is recorded (`firmware_py.records`).
+The controller's time ``t`` (s) starts at 0 when bootstrap begins and does not advance
+while the run holds (its references of eq. 17 wait for the robot).
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from drivers.base import BadFrameError, BaseDriver, BaseFeedback, BearingFrame, BearingSource
+from firmware_py.clock import Clock
+from firmware_py.phases import Phase, PhaseError, PhaseMachine, Transition, controller_phase
+from firmware_py.records import TENSOR_NAMES, RunRecord
+from firmware_py.supervisor import Command, Supervisor
+from firmware_py.tensor import TensorError, normalize
+from firmware_py.views import form_triplets
+
+log = logging.getLogger("tt1d.loop")
+
+
+class LoopConfig(BaseModel):
+    """The fixed-rate loop.
+
+    rate_hz:           cycle rate, Hz.
+    max_frame_age:     a bearing frame older than this is stale (hold), s.
+    min_triplets:      the initial view needs this many features shared with the target.
+    spin_s:            busy-wait at the end of each sleep to cut wake-up jitter, s.
+    time_scale:        simulated seconds per wall second (sim transport only; 1 = real time).
+    realtime_priority: SCHED_FIFO priority to request (1-99; None: normal scheduling).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    rate_hz: float = Field(default=30.0, gt=0.0, le=1000.0)
+    max_frame_age: float = Field(default=0.5, gt=0.0)
+    min_triplets: int = Field(default=8, ge=5)
+    spin_s: float = Field(default=0.002, ge=0.0, le=0.01)
+    time_scale: float = Field(default=1.0, gt=0.0, le=1000.0)
+    realtime_priority: int | None = Field(default=None, ge=1, le=99)
+
+
+# ----------------------------------------------------------------------------- timing
+class TimingStats:
+    """Streaming distribution of a non-negative duration (s) in 1 us bins up to
+    ``span`` s (values beyond are kept exactly): bounded memory for long runs."""
+
+    def __init__(self, span: float = 0.1, resolution: float = 1e-6):
+        self.resolution = resolution
+        self._bins = np.zeros(int(round(span / resolution)), dtype=np.int64)
+        self._over: list[float] = []
+        self.count = 0
+        self.max = 0.0
+
+    def add(self, x: float) -> None:
+        x = max(0.0, float(x))
+        i = int(x / self.resolution)
+        if i < self._bins.size:
+            self._bins[i] += 1
+        else:
+            self._over.append(x)
+        self.count += 1
+        if x > self.max:
+            self.max = x
+
+    def quantile(self, q: float) -> float:
+        """q in [0, 1]; NaN when empty (bin centres: error <= resolution / 2)."""
+        if self.count == 0:
+            return math.nan
+        rank = min(self.count - 1, int(math.ceil(q * self.count)) - 1)
+        rank = max(rank, 0)
+        cum = np.cumsum(self._bins)
+        if rank < cum[-1]:
+            i = int(np.searchsorted(cum, rank + 1))
+            return min((i + 0.5) * self.resolution, self.max)
+        return sorted(self._over)[rank - int(cum[-1])]
+
+    def histogram(self) -> dict:
+        nz = np.nonzero(self._bins)[0]
+        return {"resolution_s": self.resolution, "bins": nz.tolist(),
+                "counts": self._bins[nz].tolist(), "over": list(self._over)}
+
+    def summary_ms(self) -> dict:
+        return {"p50_ms": 1e3 * self.quantile(0.5), "p99_ms": 1e3 * self.quantile(0.99),
+                "max_ms": 1e3 * self.max, "count": self.count}
+
+
+# ----------------------------------------------------------------------------- results
+@dataclass
+class CycleResult:
+    """What one cycle did (times in s)."""
+
+    t: float
+    cycle: int
+    phase: Phase
+    command: Command | None
+    sent: bool
+    jitter: float
+    compute: float
+    overrun: bool
+    estimate: object | None = None
+    output: object | None = None
+    verdict: str = "run"
+    cause: str = ""
+
+
+@dataclass
+class LoopResult:
+    """result: "done", "fault", "stopped" or "error"."""
+
+    result: str
+    final_phase: Phase
+    fault: str | None
+    stop_cause: str | None
+    cycles: int
+    overruns: int
+    missed_deadlines: int
+    transitions: list[Transition] = field(default_factory=list)
+    timing: dict = field(default_factory=dict)
+
+    @property
+    def exit_code(self) -> int:
+        return 0 if self.result in ("done", "stopped") else 1
+
+
+def make_estimator(config=None, rng: np.random.Generator | None = None):
+    """A callable (theta1, theta2, theta3) -> TensorEstimate using
+    `firmware_py.tensor.estimate_tensor` with the estimation config and a seeded rng."""
+    from firmware_py.tensor import estimate_tensor
+
+    rng = rng if rng is not None else np.random.default_rng(0)
+
+    def estimate(theta1, theta2, theta3):
+        return estimate_tensor(theta1, theta2, theta3, rng=rng, config=config)
+
+    return estimate
+
+
+def _finite_or_nan(x) -> float:
+    try:
+        f = float(x)
+    except (TypeError, ValueError):
+        return math.nan
+    return f if math.isfinite(f) else math.nan
+
+
+# ----------------------------------------------------------------------------- the loop
+class FirmwareLoop:
+    """One homing run. Inject everything: config, supervisor, controller (anything with
+    ``reset()`` and ``step(t, estimate) -> ControlOutput``), driver, bearing source, the
+    taught target view, clock, estimator ((theta1, theta2, theta3) -> TensorEstimate),
+    an optional `RunRecord` and e-stop inputs (callables returning None or a cause)."""
+
+    def __init__(self, *, config: LoopConfig, supervisor: Supervisor, controller,
+                 driver: BaseDriver, source: BearingSource, target: BearingFrame, clock: Clock,
+                 estimator: Callable, record: RunRecord | None = None,
+                 estops: Sequence[Callable[[], str | None]] = ()):
+        if not isinstance(target, BearingFrame):
+            raise TypeError("target must be a drivers.base.BearingFrame")
+        if len(target) < config.min_triplets:
+            raise ValueError(f"target view has {len(target)} features, fewer than "
+                             f"min_triplets={config.min_triplets}")
+        self.config = config
+        self.period = 1.0 / config.rate_hz
+        self.supervisor = supervisor
+        self.controller = controller
+        self.driver = driver
+        self.source = source
+        self.target = target
+        self.clock = clock
+        self.estimator = estimator
+        self.record = record
+        self.estops = list(estops)
+        self.phases = PhaseMachine(self._on_transition)
+        self.jitter = TimingStats()
+        self.compute = TimingStats()
+        self.cycles = 0
+        self.overruns = 0
+        self.missed_deadlines = 0
+        self.bad_frames = 0
+        self.initial: BearingFrame | None = None
+        self.frame: BearingFrame | None = None
+        self.estimate = None
+        self.feedback: BaseFeedback | None = None
+        self.stop_cause: str | None = None
+        self.finished = False
+        self.t_start: float | None = None
+        self._manual_estop: str | None = None
+        self._mission_t = 0.0
+        self._mission_last: float | None = None
+        self._new_frame = False
+        self._output_valid = True
+        self._stopped_base = False
+        self._last_output = None
+        self._rec_prev = None  # previous recorded normalised tensor (sign continuity)
+
+    # ------------------------------------------------------------------ inputs from outside
+    def request_stop(self, cause: str) -> None:
+        """Ask for a clean stop (e.g. from a SIGTERM handler): the next cycle sends zero
+        and ends the run. Safe to call from a signal handler."""
+        if self.stop_cause is None:
+            self.stop_cause = str(cause)
+
+    def trigger_estop(self, cause: str = "software e-stop") -> None:
+        """Latch an e-stop (fault at the next cycle)."""
+        self._manual_estop = str(cause)
+
+    def reset(self, now: float) -> None:
+        """Clear a latched fault: back to idle (call `start` to run again)."""
+        self._manual_estop = None
+        self.supervisor.reset()
+        if self.phases.phase is Phase.FAULT:
+            self.phases.go(Phase.IDLE, now, "fault reset")
+        self.finished = False
+        self._stopped_base = False
+        self.initial = None
+        self.estimate = None
+
+    # ------------------------------------------------------------------ events
+    def _event(self, t: float, kind: str, message: str, **fields) -> None:
+        if self.record is not None:
+            try:
+                self.record.event(t, kind, message, **fields)
+            except Exception:  # noqa: BLE001 - a full disk must not stop the robot unsafely
+                log.exception("cannot write the event log")
+
+    def _on_transition(self, tr: Transition) -> None:
+        self._event(tr.t, "phase", f"{tr.source} -> {tr.target}: {tr.cause}",
+                    source=str(tr.source), target=str(tr.target), cause=tr.cause)
+
+    def _fault(self, now: float, cause: str) -> None:
+        self.supervisor.trip(cause)
+        if self.phases.phase is not Phase.FAULT and self.phases.phase is not Phase.DONE:
+            self.phases.go(Phase.FAULT, now, self.supervisor.fault or cause)
+
+    # ------------------------------------------------------------------ start
+    def start(self, now: float) -> None:
+        """Open the driver and begin arming (idle -> arming); faults if it cannot open."""
+        self.t_start = float(now)
+        self.phases.origin = self.t_start
+        self.supervisor.begin(now)
+        try:
+            self.driver.open()
+        except Exception as exc:  # noqa: BLE001
+            self._fault(now, f"driver open failed: {type(exc).__name__}: {exc}")
+            self.finished = True
+            return
+        self.phases.go(Phase.ARMING, now, "start")
+
+    # ------------------------------------------------------------------ one cycle
+    def _poll_inputs(self, now: float) -> str | None:
+        """Frame, feedback, e-stop. Returns a fault cause (driver/source broken) or None."""
+        fault = None
+        self._new_frame = False
+        try:
+            frame = self.source.poll()
+            if frame is not None:
+                if not isinstance(frame, BearingFrame):
+                    raise BadFrameError(f"bearing source returned {type(frame).__name__}")
+                if frame.stamp > now + self.config.max_frame_age:
+                    raise BadFrameError(f"frame stamp {frame.stamp:.3f} s is in the future "
+                                        f"(now {now:.3f} s)")
+                if self.frame is None or frame.stamp >= self.frame.stamp:
+                    self.frame = frame
+                    self._new_frame = True
+        except BadFrameError as exc:
+            self.bad_frames += 1
+            self._event(now, "bad_frame", str(exc))
+        except Exception as exc:  # noqa: BLE001
+            fault = f"bearing source failed: {type(exc).__name__}: {exc}"
+        try:
+            fb = self.driver.poll(now)
+            self.feedback = fb if isinstance(fb, BaseFeedback) else None
+        except Exception as exc:  # noqa: BLE001
+            fault = fault or f"driver poll failed: {type(exc).__name__}: {exc}"
+        return fault
+
+    def _estop(self) -> str | None:
+        if self._manual_estop:
+            return self._manual_estop
+        for fn in self.estops:
+            try:
+                cause = fn()
+            except Exception as exc:  # noqa: BLE001 - a broken e-stop input is an e-stop
+                return f"e-stop input failed: {type(exc).__name__}: {exc}"
+            if cause:
+                return str(cause)
+        return None
+
+    def _estimate(self, now: float) -> None:
+        if not (self._new_frame and self.initial is not None and self.frame is not None):
+            return
+        tri = form_triplets(self.initial, self.frame, self.target)
+        self._n_triplets = len(tri)
+        if len(tri) < 5:
+            self.estimate = None
+            return
+        try:
+            self.estimate = self.estimator(tri.theta1, tri.theta2, tri.theta3)
+        except Exception as exc:  # noqa: BLE001 - TensorError or worse: no estimate this frame
+            self.estimate = None
+            self._event(now, "estimate_failed", f"{type(exc).__name__}: {exc}",
+                        triplets=len(tri))
+
+    def run_cycle(self, now: float, deadline: float | None = None) -> CycleResult:
+        """Run one cycle at loop time ``now`` (s); ``deadline`` (s) is when it was due
+        (None: on time). Never raises for outside failures: they become faults."""
+        if self.phases.phase is Phase.IDLE and self.t_start is None:
+            self.start(now)
+        jitter = 0.0 if deadline is None else max(0.0, now - deadline)
+        self._n_triplets = 0
+        fault = self._poll_inputs(now)
+        estop = self._estop()
+        if fault:
+            self._fault(now, fault)
+        phase = self.phases.phase
+        output = None
+        verdict_action, cause = "run", ""
+        cmd: Command | None = None
+        send = phase not in (Phase.IDLE, Phase.ARMING)
+
+        if self.stop_cause is not None and phase is not Phase.FAULT:
+            if phase not in (Phase.DONE, Phase.HOLD, Phase.IDLE):
+                self.phases.go(Phase.HOLD, now, f"stop requested: {self.stop_cause}")
+            verdict_action, cause = "stop", self.stop_cause
+            cmd = self.supervisor.zero(now, f"stop requested: {self.stop_cause}")
+            send = phase is not Phase.IDLE
+            self.finished = True
+        elif phase is Phase.ARMING:
+            self._arming(now, estop)
+            if self.phases.phase is Phase.FAULT:
+                cmd = self.supervisor.zero(now, self.supervisor.fault or "fault")
+                send = True
+            elif self.phases.phase is Phase.BOOTSTRAP:
+                cmd = self.supervisor.zero(now, "bootstrap starts next cycle")
+                send = True
+        elif phase in (Phase.DONE, Phase.IDLE):
+            cmd = self.supervisor.zero(now, str(phase))
+        elif phase is Phase.FAULT:
+            cmd = self.supervisor.zero(now, self.supervisor.fault or "fault")
+        else:
+            self._estimate(now)
+            verdict = self.supervisor.assess(
+                now, phase, frame_age=self._frame_age(now), estimate=self.estimate,
+                feedback=self.feedback, estop=estop, output_valid=self._output_valid,
+                resume_phase=self.phases.resume_phase)
+            verdict_action, cause = verdict.action, verdict.cause
+            if verdict.action == "fault":
+                self._fault(now, verdict.cause)
+                cmd = self.supervisor.zero(now, verdict.cause)
+            elif verdict.action == "hold":
+                if phase is not Phase.HOLD:
+                    self.phases.go(Phase.HOLD, now, verdict.cause)
+                self._mission_last = None
+                cmd = self.supervisor.zero(now, verdict.cause)
+            else:
+                if phase is Phase.HOLD:
+                    resume = self.phases.resume_phase
+                    self.phases.go(resume, now, "resumed: frames fresh, estimate usable")
+                output, cmd = self._control(now)
+
+        if self.phases.phase in (Phase.FAULT, Phase.DONE):
+            self.finished = True
+        sent = False
+        if send and cmd is not None:
+            sent = self._send(now, cmd)
+        if self.phases.phase is Phase.FAULT and not self._stopped_base:
+            self._stop_base()
+        compute = max(0.0, self.clock.now() - now)
+        overrun = deadline is not None and (now + compute) > deadline + self.period
+        self.cycles += 1
+        self.jitter.add(jitter)
+        self.compute.add(compute)
+        if overrun:
+            self.overruns += 1
+            self._event(now, "overrun", f"cycle {self.cycles - 1} took {1e3 * compute:.2f} ms "
+                        f"after {1e3 * jitter:.2f} ms jitter (period {1e3 * self.period:.2f} ms)",
+                        compute_ms=1e3 * compute, jitter_ms=1e3 * jitter)
+        res = CycleResult(t=now, cycle=self.cycles - 1, phase=self.phases.phase, command=cmd,
+                          sent=sent, jitter=jitter, compute=compute, overrun=overrun,
+                          estimate=self.estimate, output=output, verdict=verdict_action,
+                          cause=cause)
+        self._record(res)
+        return res
+
+    def _frame_age(self, now: float) -> float | None:
+        return None if self.frame is None else max(0.0, now - self.frame.stamp)
+
+    def _arming(self, now: float, estop: str | None) -> None:
+        verdict = self.supervisor.assess(now, Phase.ARMING, frame_age=self._frame_age(now),
+                                         feedback=self.feedback, estop=estop)
+        if verdict.action == "fault":
+            self._fault(now, verdict.cause)
+            return
+        fb = self.feedback
+        if fb is None or not fb.ready:
+            try:
+                self.driver.arm(now)
+            except Exception as exc:  # noqa: BLE001
+                self._fault(now, f"driver arm failed: {type(exc).__name__}: {exc}")
+            return
+        age = self._frame_age(now)
+        if self.frame is None or age is None or age > self.config.max_frame_age:
+            return
+        n = len(form_triplets(self.frame, self.frame, self.target))
+        if n < self.config.min_triplets:
+            return
+        self.initial = self.frame
+        self.estimate = None
+        try:
+            self.controller.reset()
+        except Exception as exc:  # noqa: BLE001
+            self._fault(now, f"controller reset failed: {type(exc).__name__}: {exc}")
+            return
+        self._mission_t = 0.0
+        self._mission_last = None
+        self._output_valid = True
+        self.phases.go(Phase.BOOTSTRAP, now, f"base ready; initial view seq {self.frame.seq} "
+                       f"with {n} features shared with the target")
+
+    def _control(self, now: float):
+        if self._mission_last is not None:
+            self._mission_t += max(0.0, now - self._mission_last)
+        self._mission_last = now
+        out = self.supervisor.step_controller(self.controller, self._mission_t, self.estimate)
+        if out is None:  # the controller raised: the supervisor latched the fault
+            self._fault(now, self.supervisor.fault or "controller exception")
+            self._output_valid = False
+            return None, self.supervisor.zero(now, self.supervisor.fault or "fault")
+        self._last_output = out
+        try:
+            target = controller_phase(getattr(out, "phase", None))
+            if bool(getattr(out, "done", False)):
+                target = Phase.DONE
+            if target is not self.phases.phase:
+                self.phases.go(target, now, self._phase_cause(out, target))
+        except PhaseError as exc:
+            self._fault(now, f"controller: {exc}")
+            return out, self.supervisor.zero(now, str(exc))
+        self._output_valid = bool(getattr(out, "valid", False))
+        diag = getattr(out, "diagnostics", None)
+        if not self._output_valid and isinstance(diag, dict) and diag.get(
+                "invalid_bootstrap_timeout"):
+            self._fault(now, "controller: bootstrap ended without a usable estimate "
+                             "(bootstrap_max_duration)")
+            return out, self.supervisor.zero(now, "bootstrap timeout")
+        if self.phases.phase is Phase.DONE:
+            return out, self.supervisor.zero(now, "done")
+        return out, self.supervisor.filter(now, out)
+
+    @staticmethod
+    def _phase_cause(out, target: Phase) -> str:
+        diag = getattr(out, "diagnostics", None) or {}
+        reason = diag.get("reason") if isinstance(diag, dict) else None
+        if isinstance(reason, str) and reason:
+            return f"controller: {reason}"
+        return f"controller entered {target}"
+
+    def _send(self, now: float, cmd: Command) -> bool:
+        try:
+            self.driver.send_velocity(cmd.v, cmd.w, now)
+            return True
+        except Exception as exc:  # noqa: BLE001
+            self._fault(now, f"driver send failed: {type(exc).__name__}: {exc}")
+            self.finished = True
+            return False
+
+    def _stop_base(self) -> None:
+        self._stopped_base = True
+        try:
+            self.driver.stop()
+        except Exception:  # noqa: BLE001 - stop must never raise; log if it does
+            log.exception("driver stop raised")
+
+    def _record(self, res: CycleResult) -> None:
+        if self.record is None:
+            return
+        est, out, fb, cmd = res.estimate, res.output, self.feedback, res.command
+        row = {"t": res.t - (self.t_start or 0.0), "cycle": res.cycle, "phase": str(res.phase),
+               "frame_seq": None if self.frame is None else self.frame.seq,
+               "frame_age": self._frame_age(res.t), "n_triplets": self._n_triplets or None,
+               "jitter_ms": 1e3 * res.jitter, "compute_ms": 1e3 * res.compute,
+               "overrun": res.overrun}
+        if est is not None:
+            try:
+                row.update(inliers=est.n_inliers, residual_deg=math.degrees(est.rms_residual_rad),
+                           degeneracy=_finite_or_nan(est.degeneracy),
+                           trustworthy=bool(est.trustworthy))
+                flat = np.asarray(est.tensor, dtype=float)
+                try:
+                    flat = normalize(flat, self._rec_prev)
+                    self._rec_prev = flat
+                except TensorError:
+                    pass
+                flat = flat.ravel()
+                row.update({n: float(x) for n, x in zip(TENSOR_NAMES, flat)})
+            except Exception:  # noqa: BLE001 - a fake estimate in a test
+                pass
+        if out is not None:
+            diag = getattr(out, "diagnostics", None) or {}
+            if isinstance(diag, dict):
+                for key in ("y1", "y2", "yd1", "yd2", "s1", "s2", "det"):
+                    if key in diag:
+                        row[key] = _finite_or_nan(diag[key])
+                for i, name in enumerate(TENSOR_NAMES):
+                    if name in diag:
+                        row[name] = _finite_or_nan(diag[name])
+        if cmd is not None:
+            row.update(v_cmd=cmd.v_cmd, w_cmd=cmd.w_cmd, v=cmd.v, w=cmd.w)
+        if fb is not None:
+            row.update(fb_v=_finite_or_nan(fb.v), fb_w=_finite_or_nan(fb.w))
+        try:
+            self.record.cycle(row)
+        except Exception:  # noqa: BLE001
+            log.exception("cannot record the cycle")
+
+    # ------------------------------------------------------------------ real time
+    def run(self, max_cycles: int | None = None) -> LoopResult:
+        """Run cycles on absolute deadlines until finished (or ``max_cycles`` more), then stop
+        the base. Any exception from a cycle sends zero, stops the base and ends the run
+        with result "error" (KeyboardInterrupt/SystemExit are re-raised after that)."""
+        gc.collect()
+        gc.freeze()
+        t0 = self.clock.now()
+        if self.t_start is None:
+            self.start(t0)
+        k = 0
+        result = None
+        limit = None if max_cycles is None else self.cycles + int(max_cycles)
+        try:
+            while not self.finished and (limit is None or self.cycles < limit):
+                deadline = t0 + k * self.period
+                self.clock.sleep_until(deadline)
+                res = self.run_cycle(self.clock.now(), deadline)
+                end = self.clock.now()
+                nxt = k + 1
+                if end > t0 + nxt * self.period:
+                    if not res.overrun:  # late only after its compute was measured
+                        self.overruns += 1
+                    nxt = int(math.ceil((end - t0) / self.period - 1e-9))
+                    nxt = max(nxt, k + 1)
+                    self.missed_deadlines += nxt - (k + 1)
+                k = nxt
+        except BaseException as exc:
+            now = self.clock.now()
+            log.exception("loop failed")
+            self._emergency_zero(now)
+            self.supervisor.trip(f"internal error: {type(exc).__name__}: {exc}")
+            result = "error"
+            if not isinstance(exc, Exception):
+                self.finish(result)
+                raise
+        finally:
+            gc.unfreeze()
+        return self.finish(result)
+
+    def _emergency_zero(self, now: float) -> None:
+        try:
+            self.driver.send_velocity(0.0, 0.0, now)
+        except Exception:  # noqa: BLE001
+            log.exception("emergency zero failed")
+        self._stop_base()
+
+    def finish(self, result: str | None = None) -> LoopResult:
+        """Zero and stop the base (once), close the record, and summarise the run."""
+        now = self.clock.now()
+        if not self._stopped_base:
+            if self.phases.phase not in (Phase.IDLE,):
+                try:
+                    self.driver.send_velocity(0.0, 0.0, now)
+                except Exception:  # noqa: BLE001
+                    log.exception("final zero failed")
+            self._stop_base()
+        if result is None:
+            if self.phases.phase is Phase.DONE:
+                result = "done"
+            elif self.supervisor.fault is not None or self.phases.phase is Phase.FAULT:
+                result = "fault"
+            else:
+                result = "stopped"
+        timing = {"jitter": self.jitter.summary_ms(), "compute": self.compute.summary_ms(),
+                  "overruns": self.overruns, "missed_deadlines": self.missed_deadlines,
+                  "rate_hz": self.config.rate_hz}
+        res = LoopResult(result=result, final_phase=self.phases.phase,
+                         fault=self.supervisor.fault, stop_cause=self.stop_cause,
+                         cycles=self.cycles, overruns=self.overruns,
+                         missed_deadlines=self.missed_deadlines,
+                         transitions=list(self.phases.history), timing=timing)
+        if self.record is not None and not self.record.closed:
+            self._event(now, "end", f"run ended: {result}", result=result)
+            summary = {
+                "result": result, "exit_code": res.exit_code, "final_phase": str(res.final_phase),
+                "fault": res.fault, "stop_cause": res.stop_cause, "cycles": res.cycles,
+                "duration_s": now - (self.t_start if self.t_start is not None else now),
+                "bad_frames": self.bad_frames, "timing": timing,
+                "timing_histograms": {"jitter": self.jitter.histogram(),
+                                      "compute": self.compute.histogram()},
+                "transitions": [{"t": tr.t - (self.t_start or 0.0), "from": str(tr.source),
+                                 "to": str(tr.target), "cause": tr.cause}
+                                for tr in res.transitions],
+                "ended_wall": time.time(),
+            }
+            try:
+                self.record.close(summary)
+            except Exception:  # noqa: BLE001
+                log.exception("cannot close the run record")
+        return res

@@ -1,0 +1,253 @@
+"""Run records: one directory per run, written incrementally.
+
+    <root>/<YYYYmmdd-HHMMSS>-<name>/
+        config.yaml      the resolved configuration (every default filled in)
+        telemetry.csv    one row per loop cycle (columns: `TELEMETRY_COLUMNS`)
+        events.jsonl     one JSON object per event (phase transitions, faults, overruns...)
+        summary.json     result, final phase, fault cause, timing statistics
+
+The loop never waits on the disk: `RunRecord.cycle` puts the row on a queue and a
+writer thread writes it; the thread flushes and fsyncs the telemetry at least every
+`flush_interval` s, so a crash or power loss loses at most about that much.
+Events are rare and written (and flushed) at once. ``summary.json`` is written at the
+start with result ``running`` (a run that never finished shows as such) and replaced
+atomically at the end.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import json
+import math
+import os
+import queue
+import threading
+import time
+from pathlib import Path
+
+import yaml
+
+TENSOR_NAMES = tuple(f"T{i}{j}{k}" for i in (1, 2) for j in (1, 2) for k in (1, 2))
+
+#: Telemetry columns (units: s, m/s, rad/s, ms, deg); missing values are empty cells.
+TELEMETRY_COLUMNS: tuple[str, ...] = (
+    "t", "cycle", "phase", "frame_seq", "frame_age", "n_triplets", "inliers",
+    "residual_deg", "degeneracy", "trustworthy",
+    *TENSOR_NAMES,
+    "y1", "y2", "yd1", "yd2", "s1", "s2", "det",
+    "v_cmd", "w_cmd", "v", "w", "fb_v", "fb_w",
+    "jitter_ms", "compute_ms", "overrun",
+)
+
+
+def _cell(x):
+    if x is None:
+        return ""
+    if isinstance(x, bool):
+        return int(x)
+    if isinstance(x, float):
+        return "" if math.isnan(x) else repr(x)
+    return x
+
+
+def _json_default(obj):
+    if hasattr(obj, "item"):
+        return obj.item()
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    return str(obj)
+
+
+def _finite_json(obj):
+    """NaN and infinities become null (strict JSON)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): _finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_json(v) for v in obj]
+    if hasattr(obj, "item") and not hasattr(obj, "__len__"):
+        return _finite_json(obj.item())
+    return obj
+
+
+def write_json_atomic(path: Path, data) -> None:
+    """Write strict JSON (NaN -> null) to a temporary file, fsync, rename over `path`."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(_finite_json(data), fh, indent=2, default=_json_default)
+        fh.write("\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+class RunRecord:
+    """A run directory being written. Use `RunRecord.create`; call `close` at the end."""
+
+    def __init__(self, path: Path, config: dict | None, *, flush_interval: float = 1.0,
+                 threaded: bool = True):
+        self.path = Path(path)
+        self.flush_interval = float(flush_interval)
+        self.path.mkdir(parents=True, exist_ok=False)
+        with open(self.path / "config.yaml", "w", encoding="utf-8") as fh:
+            yaml.safe_dump(config or {}, fh, sort_keys=False)
+        self._tel = open(self.path / "telemetry.csv", "w", encoding="utf-8", newline="")
+        self._csv = csv.writer(self._tel)
+        self._csv.writerow(TELEMETRY_COLUMNS)
+        self._tel.flush()
+        self._events = open(self.path / "events.jsonl", "a", encoding="utf-8")
+        self._lock = threading.Lock()
+        self._last_flush = time.monotonic()
+        self.rows = 0
+        self.closed = False
+        write_json_atomic(self.path / "summary.json", {"result": "running"})
+        self._queue: queue.SimpleQueue | None = None
+        self._thread: threading.Thread | None = None
+        if threaded:
+            self._queue = queue.SimpleQueue()
+            self._thread = threading.Thread(target=self._writer, name="tt1d-record",
+                                            daemon=True)
+            self._thread.start()
+
+    @staticmethod
+    def create(root, config: dict | None, name: str = "run", *, now=None,
+               flush_interval: float = 1.0, threaded: bool = True) -> "RunRecord":
+        """New run directory under `root` named after the wall time (``now``: a datetime)."""
+        stamp = (now or _dt.datetime.now()).strftime("%Y%m%d-%H%M%S")
+        root = Path(root)
+        root.mkdir(parents=True, exist_ok=True)
+        for i in range(1000):
+            path = root / (f"{stamp}-{name}" + (f"-{i}" if i else ""))
+            if not path.exists():
+                try:
+                    return RunRecord(path, config, flush_interval=flush_interval,
+                                     threaded=threaded)
+                except FileExistsError:
+                    continue
+        raise OSError(f"cannot create a run directory under {root}")
+
+    # ------------------------------------------------------------------ writing
+    def cycle(self, row: dict) -> None:
+        """Record one loop cycle (a dict keyed by `TELEMETRY_COLUMNS`). Never blocks."""
+        if self.closed:
+            return
+        cells = [_cell(row.get(c)) for c in TELEMETRY_COLUMNS]
+        if self._queue is not None:
+            self._queue.put(cells)
+        else:
+            self._write_row(cells)
+
+    def event(self, t: float, kind: str, message: str, **fields) -> None:
+        """Append one event (kind: e.g. "phase", "fault", "overrun") and flush it."""
+        if self.closed:
+            return
+        rec = {"t": t, "wall": time.time(), "kind": kind, "message": message, **fields}
+        line = json.dumps(_finite_json(rec), default=_json_default)
+        with self._lock:
+            self._events.write(line + "\n")
+            self._events.flush()
+
+    def _write_row(self, cells) -> None:
+        with self._lock:
+            self._csv.writerow(cells)
+            self.rows += 1
+            now = time.monotonic()
+            if now - self._last_flush >= self.flush_interval:
+                self._flush_locked(now)
+
+    def _flush_locked(self, now: float) -> None:
+        self._tel.flush()
+        os.fsync(self._tel.fileno())
+        self._events.flush()
+        self._last_flush = now
+
+    def flush(self) -> None:
+        """Write out everything queued so far (waits for the writer thread)."""
+        if self._queue is not None and self._thread is not None and self._thread.is_alive():
+            done = threading.Event()
+            self._queue.put(done)
+            done.wait(timeout=10.0)
+        with self._lock:
+            if not self._tel.closed:
+                self._flush_locked(time.monotonic())
+
+    def _writer(self) -> None:
+        assert self._queue is not None
+        while True:
+            try:
+                item = self._queue.get(timeout=self.flush_interval / 2)
+            except queue.Empty:
+                with self._lock:
+                    if time.monotonic() - self._last_flush >= self.flush_interval:
+                        self._flush_locked(time.monotonic())
+                continue
+            if item is None:
+                return
+            if isinstance(item, threading.Event):
+                item.set()
+                continue
+            self._write_row(item)
+
+    def close(self, summary: dict) -> None:
+        """Flush and close the files, then write summary.json (atomically)."""
+        if self.closed:
+            return
+        if self._queue is not None and self._thread is not None:
+            self._queue.put(None)
+            self._thread.join(timeout=10.0)
+        with self._lock:
+            self._flush_locked(time.monotonic())
+            self._tel.close()
+            self._events.close()
+            self.closed = True
+        write_json_atomic(self.path / "summary.json", summary)
+
+
+def read_telemetry(run_dir) -> dict[str, list]:
+    """Telemetry columns of a run directory: numeric columns as floats (NaN if empty),
+    ``phase`` as strings. Raises FileNotFoundError / ValueError on a missing or bad file."""
+    path = Path(run_dir) / "telemetry.csv"
+    with open(path, encoding="utf-8", newline="") as fh:
+        reader = csv.reader(fh)
+        try:
+            header = next(reader)
+        except StopIteration:
+            raise ValueError(f"{path} is empty") from None
+        cols: dict[str, list] = {h: [] for h in header}
+        for lineno, row in enumerate(reader, start=2):
+            if len(row) != len(header):
+                if lineno > 2 and not any(row):
+                    continue
+                # a torn last line (crash while writing) is dropped, others are errors
+                try:
+                    next(reader)
+                except StopIteration:
+                    break
+                raise ValueError(f"{path}:{lineno}: {len(row)} cells, expected {len(header)}")
+            for h, cell in zip(header, row):
+                if h == "phase":
+                    cols[h].append(cell)
+                else:
+                    try:
+                        cols[h].append(float(cell) if cell != "" else math.nan)
+                    except ValueError:
+                        raise ValueError(f"{path}:{lineno}: column {h!r} is not a number: "
+                                         f"{cell!r}") from None
+    return cols
+
+
+def read_events(run_dir) -> list[dict]:
+    """Events of a run directory (unparseable lines, e.g. a torn last line, are skipped)."""
+    out = []
+    path = Path(run_dir) / "events.jsonl"
+    if not path.exists():
+        return out
+    with open(path, encoding="utf-8") as fh:
+        for line in fh:
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return out

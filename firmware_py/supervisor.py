@@ -1,0 +1,329 @@
+"""Safety supervisor: the only path from the controller to the base driver.
+
+Per cycle the loop asks the supervisor three things:
+
+1. `assess`: given the inputs of the cycle (frame age, estimate, base feedback,
+   e-stop, elapsed time) should the robot run, hold (zero command, resumable) or fault
+   (zero command, latched until `reset`)?
+2. `step_controller`: call the controller; any exception becomes a latched fault and
+   a zero command, it never propagates.
+3. `filter`: turn the controller's output into the command actually sent: zero when
+   the output is invalid or not finite, else clamped to the velocity limits and
+   scaled (keeping the curvature) so that no wheel exceeds ``max_wheel_speed``, then
+   rate-limited by the acceleration limits (ros2 diff_drive_controller names:
+   ``linear.x.max_velocity``, ``linear.x.max_acceleration``, ``angular.z.*``); the
+   acceleration limit comes last so that it holds on every cycle.
+
+Safety stops (hold, fault, invalid output) are an immediate zero: they bypass the
+acceleration limit on purpose (the base's own deceleration applies), so that a zero
+command is on its way within the cycle that detected the problem.
+
+Triggers and what they do (times in s, loop clock):
+
+==========================  =====  ===============================================
+trigger                     kind   condition
+==========================  =====  ===============================================
+e-stop input                fault  any e-stop input active
+base error                  fault  ``BaseFeedback.error`` set (ignored while arming:
+                                   the arming sequence clears errors)
+missing feedback            fault  ``now - BaseFeedback.last_rx > feedback_timeout``
+                                   (after arming)
+driver exception            fault  the driver raised (reported by the loop)
+controller exception        fault  the controller raised
+max run time                fault  ``now - start > max_run_time``
+arming timeout              fault  base not ready ``arm_timeout`` after start
+hold too long               fault  hold lasted more than ``max_hold_time``
+stale frames                hold   newest frame older than ``max_frame_age``
+bad estimate                hold   no estimate, untrustworthy (outside bootstrap),
+                                   fewer than ``min_inliers`` inliers or an invalid
+                                   controller output, for longer than
+                                   ``estimate_timeout``
+==========================  =====  ===============================================
+
+A hold ends (the run resumes) once frames are fresh and the estimate is usable
+continuously for ``hold_recovery_time``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from drivers.base import BaseFeedback
+from firmware_py.kinematics import wheel_speeds
+from firmware_py.phases import Phase
+
+log = logging.getLogger("tt1d.supervisor")
+
+
+# ----------------------------------------------------------------------------- config
+class AxisLimits(BaseModel):
+    """Limits of one body axis (ros2 diff_drive_controller style; None: unlimited).
+
+    max_velocity:     |v| in m/s (linear.x) or |w| in rad/s (angular.z).
+    max_acceleration: |dv/dt| in m/s^2 or |dw/dt| in rad/s^2, for normal commands
+                      (safety stops to zero are immediate).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    max_velocity: float | None = Field(default=None, gt=0.0)
+    max_acceleration: float | None = Field(default=None, gt=0.0)
+
+
+class LinearLimits(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    x: AxisLimits = AxisLimits(max_velocity=0.5, max_acceleration=1.0)
+
+
+class AngularLimits(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    z: AxisLimits = AxisLimits(max_velocity=1.5, max_acceleration=3.0)
+
+
+class RobotConfig(BaseModel):
+    """The differential-drive base: geometry (for `firmware_py.kinematics`) and limits.
+
+    wheel_radius:           m.
+    wheel_separation:       track width, m.
+    gear_ratio:             motor revolutions per wheel revolution.
+    left_wheel_direction,
+    right_wheel_direction:  +1 or -1: sign of the motor speed that drives that wheel
+                            forward (for the drivers).
+    max_wheel_speed:        motor speed limit, rev/s (None: unlimited).
+    linear, angular:        `AxisLimits` for v (linear.x) and w (angular.z).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    wheel_radius: float = Field(default=0.0825, gt=0.0, le=5.0)
+    wheel_separation: float = Field(default=0.38, gt=0.0, le=20.0)
+    gear_ratio: float = Field(default=1.0, gt=0.0)
+    left_wheel_direction: Literal[1, -1] = 1
+    right_wheel_direction: Literal[1, -1] = 1
+    max_wheel_speed: float | None = Field(default=None, gt=0.0)
+    linear: LinearLimits = LinearLimits()
+    angular: AngularLimits = AngularLimits()
+
+
+class SupervisorConfig(BaseModel):
+    """Safety policy (times in s, loop clock).
+
+    min_inliers:        fewer RANSAC inliers than this makes the estimate unusable.
+    estimate_timeout:   hold after the estimate has been unusable this long.
+    feedback_timeout:   fault when the base has sent nothing for this long.
+    arm_timeout:        fault when the base is not ready this long after the start.
+    max_run_time:       fault when the run lasts longer (None: no limit).
+    max_hold_time:      fault when a hold lasts longer (None: hold forever).
+    hold_recovery_time: frames fresh and estimate usable this long ends a hold.
+    estop_file:         e-stop while this file exists (None: no file input).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    min_inliers: int = Field(default=8, ge=5)
+    estimate_timeout: float = Field(default=1.0, ge=0.0)
+    feedback_timeout: float = Field(default=0.5, gt=0.0)
+    arm_timeout: float = Field(default=10.0, gt=0.0)
+    max_run_time: float | None = Field(default=600.0, gt=0.0)
+    max_hold_time: float | None = Field(default=30.0, gt=0.0)
+    hold_recovery_time: float = Field(default=0.5, ge=0.0)
+    estop_file: str | None = None
+
+
+# ----------------------------------------------------------------------------- verdicts
+@dataclass(frozen=True)
+class Verdict:
+    """action: "run", "hold" or "fault"; cause: why (empty when running)."""
+
+    action: Literal["run", "hold", "fault"]
+    cause: str = ""
+
+
+RUN = Verdict("run")
+
+
+@dataclass(frozen=True)
+class Command:
+    """What goes to the driver: (v m/s, w rad/s) as limited, and what was asked."""
+
+    v: float
+    w: float
+    v_cmd: float
+    w_cmd: float
+    limited: bool
+    zero_cause: str = ""
+
+
+def estimate_usable(estimate, phase: Phase, min_inliers: int) -> tuple[bool, str]:
+    """(usable, reason). In bootstrap an untrustworthy estimate is expected (no baseline
+    yet), so only its presence and inlier count matter there."""
+    if estimate is None:
+        return False, "no estimate"
+    n = int(getattr(estimate, "n_inliers", 0))
+    if estimate.inliers.size and n < min_inliers:
+        return False, f"{n} inliers < {min_inliers}"
+    if not estimate.trustworthy and phase is not Phase.BOOTSTRAP:
+        return False, "estimate untrustworthy"
+    return True, ""
+
+
+def _clamp(x: float, lim: float | None) -> float:
+    return x if lim is None else min(max(x, -lim), lim)
+
+
+class Supervisor:
+    """See the module docstring. ``max_frame_age`` (s) comes from the loop section."""
+
+    def __init__(self, robot: RobotConfig | None = None, config: SupervisorConfig | None = None,
+                 max_frame_age: float = 0.5):
+        self.robot = robot or RobotConfig()
+        self.config = config or SupervisorConfig()
+        if not (math.isfinite(max_frame_age) and max_frame_age > 0):
+            raise ValueError(f"max_frame_age must be > 0 s, got {max_frame_age!r}")
+        self.max_frame_age = float(max_frame_age)
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Clear a latched fault and all timers (the run starts over from idle)."""
+        self.fault: str | None = None
+        self.start: float | None = None
+        self._bad_since: float | None = None
+        self._good_since: float | None = None
+        self._hold_since: float | None = None
+        self._last_t: float | None = None
+        self._v = 0.0
+        self._w = 0.0
+
+    def begin(self, now: float) -> None:
+        """The run starts (arming begins): run time and arming timeout count from here."""
+        self.start = float(now)
+
+    def trip(self, cause: str) -> Verdict:
+        """Latch a fault (the first cause wins)."""
+        if self.fault is None:
+            self.fault = str(cause)
+            log.error("fault: %s", cause)
+        return Verdict("fault", self.fault)
+
+    # ------------------------------------------------------------------ assess
+    def assess(self, now: float, phase: Phase, *, frame_age: float | None, estimate=None,
+               feedback: BaseFeedback | None = None, estop: str | None = None,
+               output_valid: bool = True, resume_phase: Phase | None = None) -> Verdict:
+        """Decide run / hold / fault for this cycle (see the module table)."""
+        cfg = self.config
+        if self.fault is not None:
+            return Verdict("fault", self.fault)
+        if estop:
+            return self.trip(f"e-stop: {estop}")
+        if phase in (Phase.IDLE, Phase.DONE):
+            return RUN
+        start = now if self.start is None else self.start
+        if cfg.max_run_time is not None and now - start > cfg.max_run_time:
+            return self.trip(f"max run time {cfg.max_run_time:g} s exceeded")
+        if phase is Phase.ARMING:
+            if feedback is None or not feedback.ready:
+                if now - start > cfg.arm_timeout:
+                    why = f" (base error: {feedback.error})" if feedback and feedback.error else ""
+                    return self.trip(f"base not ready after arm_timeout {cfg.arm_timeout:g} s{why}")
+            return RUN
+        if feedback is None:
+            return self.trip("no base feedback")
+        if feedback.error:
+            return self.trip(f"base error: {feedback.error}")
+        if feedback.last_rx is None or now - feedback.last_rx > cfg.feedback_timeout:
+            age = "never" if feedback.last_rx is None else f"{now - feedback.last_rx:.3f} s ago"
+            return self.trip(f"base feedback lost (last message {age}, "
+                             f"feedback_timeout {cfg.feedback_timeout:g} s)")
+        if not feedback.ready:
+            return self.trip("base no longer ready")
+
+        # hold conditions
+        judged = resume_phase if phase is Phase.HOLD and resume_phase else phase
+        fresh = frame_age is not None and frame_age <= self.max_frame_age
+        usable, why = estimate_usable(estimate, judged, cfg.min_inliers)
+        if usable and not output_valid and phase is not Phase.HOLD:
+            usable, why = False, "controller output invalid"
+        if usable:
+            self._bad_since = None
+        elif self._bad_since is None:
+            self._bad_since = now
+        if fresh and usable:
+            self._good_since = now if self._good_since is None else self._good_since
+        else:
+            self._good_since = None
+
+        if phase is Phase.HOLD:
+            if self._hold_since is None:
+                self._hold_since = now
+            if cfg.max_hold_time is not None and now - self._hold_since > cfg.max_hold_time:
+                return self.trip(f"hold lasted more than max_hold_time {cfg.max_hold_time:g} s")
+            if resume_phase is None:
+                return Verdict("hold", "cannot resume")
+            if self._good_since is not None and now - self._good_since >= cfg.hold_recovery_time:
+                self._hold_since = None
+                return RUN
+            return Verdict("hold", "waiting for fresh frames and a usable estimate")
+        self._hold_since = None
+        if not fresh:
+            age = "no frame yet" if frame_age is None else f"newest frame {frame_age:.3f} s old"
+            return Verdict("hold", f"stale frames ({age} > max_frame_age "
+                                   f"{self.max_frame_age:g} s)")
+        if self._bad_since is not None and now - self._bad_since > cfg.estimate_timeout:
+            return Verdict("hold", f"{why} for {now - self._bad_since:.3f} s "
+                                   f"(> estimate_timeout {cfg.estimate_timeout:g} s)")
+        return RUN
+
+    # ------------------------------------------------------------------ controller
+    def step_controller(self, controller, t: float, estimate):
+        """controller.step(t, estimate), or None after latching a fault if it raised."""
+        try:
+            return controller.step(t, estimate)
+        except Exception as exc:  # noqa: BLE001 - the point: nothing gets past here
+            log.exception("controller raised")
+            self.trip(f"controller exception: {type(exc).__name__}: {exc}")
+            return None
+
+    # ------------------------------------------------------------------ command
+    def zero(self, now: float, cause: str, v_cmd: float = 0.0, w_cmd: float = 0.0) -> Command:
+        """An immediate zero command; the rate limiter restarts from rest."""
+        self._v = self._w = 0.0
+        self._last_t = float(now)
+        return Command(0.0, 0.0, v_cmd, w_cmd, limited=bool(v_cmd or w_cmd), zero_cause=cause)
+
+    def filter(self, now: float, output) -> Command:
+        """Limited command for a controller output (anything with v, w, valid)."""
+        if output is None:
+            return self.zero(now, "no controller output")
+        try:
+            v_cmd, w_cmd = float(output.v), float(output.w)
+        except (TypeError, ValueError, AttributeError):
+            return self.zero(now, "controller output is not numeric")
+        if not getattr(output, "valid", False):
+            return self.zero(now, "controller output invalid",
+                             *(x if math.isfinite(x) else 0.0 for x in (v_cmd, w_cmd)))
+        if not (math.isfinite(v_cmd) and math.isfinite(w_cmd)):
+            return self.zero(now, "controller output not finite")
+        lin, ang = self.robot.linear.x, self.robot.angular.z
+        v, w = _clamp(v_cmd, lin.max_velocity), _clamp(w_cmd, ang.max_velocity)
+        if self.robot.max_wheel_speed is not None:
+            r = self.robot
+            left, right = wheel_speeds(v, w, r.wheel_radius, r.wheel_separation, r.gear_ratio)
+            peak = max(abs(left), abs(right))
+            if peak > r.max_wheel_speed:
+                k = r.max_wheel_speed / peak
+                v, w = v * k, w * k
+        dt = 0.0 if self._last_t is None else max(0.0, now - self._last_t)
+        if lin.max_acceleration is not None:
+            dv = lin.max_acceleration * dt
+            v = min(max(v, self._v - dv), self._v + dv)
+        if ang.max_acceleration is not None:
+            dw = ang.max_acceleration * dt
+            w = min(max(w, self._w - dw), self._w + dw)
+        self._v, self._w, self._last_t = v, w, float(now)
+        return Command(v, w, v_cmd, w_cmd, limited=(v != v_cmd or w != w_cmd))

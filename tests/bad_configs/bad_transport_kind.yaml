@@ -1,0 +1,3 @@
+# expect: transport.kind: must be one of sim, can, mavlink (got 'serial')
+transport:
+  kind: serial

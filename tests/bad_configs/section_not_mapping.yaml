@@ -1,0 +1,2 @@
+# expect: supervisor: must be a mapping of keys (got 5)
+supervisor: 5

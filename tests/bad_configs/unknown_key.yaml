@@ -1,0 +1,3 @@
+# expect: robot.wheel_radiu: unknown key; did you mean 'wheel_radius'?
+robot:
+  wheel_radiu: 0.1

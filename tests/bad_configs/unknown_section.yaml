@@ -1,0 +1,3 @@
+# expect: controler: unknown key; did you mean 'controller'?
+controler:
+  tau: 10
