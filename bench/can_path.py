@@ -1,0 +1,193 @@
+"""CAN path latency and jitter at 50 Hz over the simulator's socketcand endpoint.
+
+Processes: the simulated base node (``python -m hil_sim.can_node``, serving socketcand on
+an ephemeral 127.0.0.1 port and publishing bearing frames over UDP at ``--rate`` Hz)
+and this process as the controller: a `drivers.bearing_udp.BearingUdpSource` and a
+`drivers.odrive_can.OdriveCanDriver` on python-can's stock socketcand interface.
+
+Measured (DRIVER LEVEL: the firmware loop's estimation and control compute is not in
+the path; each bearing frame triggers ``driver.poll`` + ``driver.send_velocity`` at once):
+
+* latency, bearing frame arrival at the controller -> both Set_Input_Vel frames
+  (a) on the bus (socketcand server receive stamp) and (b) received by the node;
+* jitter of the command stream seen by the node: |interval - period| between
+  consecutive Set_Input_Vel of one axis (and the bearing stream at the controller, for
+  reference: the commands inherit its timing).
+
+Commands carry a unique velocity per frame, so each pair on the bus is matched to its
+frame. All times are ``time.time()`` of one machine (both processes). Goal: p99 latency
+<= 5 ms. Usage: ``python bench/can_path.py [--seconds 10] [--rate 50] [--json]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from drivers import cansimple as cs  # noqa: E402
+from drivers.bearing_udp import BearingUdpConfig, BearingUdpSource  # noqa: E402
+from drivers.odrive_can import CanTransportConfig, OdriveCanDriver  # noqa: E402
+from firmware_py.supervisor import RobotConfig  # noqa: E402
+
+GOAL_P99_MS = 5.0
+
+
+def _pct(values, q) -> float:
+    return float(np.percentile(np.asarray(values), q)) if len(values) else float("nan")
+
+
+def run(seconds: float, rate: float, landmarks: int) -> dict:
+    robot = RobotConfig()
+    src = BearingUdpSource(BearingUdpConfig(port=0), clock=time.time)
+    tmp = Path(tempfile.mkdtemp(prefix="tt1d-can-bench-"))
+    cmd_log = tmp / "cmd.csv"
+    node = subprocess.Popen(
+        [sys.executable, "-m", "hil_sim.can_node", "--port", "0", "--bearing-udp",
+         f"127.0.0.1:{src.port}", "--bearing-rate", str(rate), "--landmarks", str(landmarks),
+         "--cmd-log", str(cmd_log), "--duration", str(seconds + 30)],
+        cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.PIPE, text=True)
+    drv = None
+    sent: dict[tuple[int, bytes], tuple[int, float]] = {}
+    arrivals: list[float] = []
+    try:
+        ready_line = node.stdout.readline()
+        if not ready_line.startswith("READY"):
+            raise RuntimeError(f"node did not start: {ready_line!r}")
+        port = json.loads(ready_line.split(" ", 1)[1])["port"]
+        cfg = CanTransportConfig(port=port)
+        drv = OdriveCanDriver(cfg, robot)
+        drv.open()
+        end = time.monotonic() + 10.0
+        while time.monotonic() < end:  # arm (the frames keep the watchdog fed)
+            now = time.monotonic()
+            fb = drv.poll(now)
+            if fb.ready:
+                break
+            drv.arm(now)
+            drv.send_velocity(0.0, 0.0, now)
+            src.poll()
+            time.sleep(0.01)
+        else:
+            raise RuntimeError(f"driver not ready: {drv.poll(time.monotonic())}")
+        k = 0
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            select.select([src._sock], [], [], 0.05)
+            frame = src.poll()
+            if frame is None:
+                continue
+            now = time.monotonic()
+            drv.poll(now)
+            v = 0.02 + 1e-5 * (k % 20000)  # unique per frame -> unique wheel commands
+            drv.send_velocity(v, 0.0, now)
+            left, right = drv.poll(now).extra["wheel_command"]
+            for node_id, cmd in ((cfg.left_node_id, left), (cfg.right_node_id, right)):
+                data = bytes(cs.set_input_vel(node_id, cmd).data)
+                sent[(node_id, data)] = (k, frame.stamp)
+            arrivals.append(frame.stamp)
+            k += 1
+        fb = drv.poll(time.monotonic())
+        errors = fb.error
+        drv.stop()
+        time.sleep(0.2)
+    finally:
+        if drv is not None:
+            drv.close()
+        src.close()
+        if node.poll() is None:
+            node.send_signal(signal.SIGTERM)
+        try:
+            node.wait(10)
+        except subprocess.TimeoutExpired:
+            node.kill()
+            node.wait(5)
+    # match the node's receive log to the frames
+    rx: dict[int, dict[int, tuple[float, float]]] = {}
+    per_axis: dict[int, list[float]] = {}
+    with open(cmd_log, newline="") as f:
+        for row in csv.DictReader(f):
+            arb = int(row["arb_id"], 16)
+            node_id = arb >> 5
+            t_node, t_bus = float(row["rx_wall"]), float(row["bus_stamp"])
+            per_axis.setdefault(node_id, []).append(t_node)
+            key = (node_id, bytes.fromhex(row["data"]))
+            if key in sent:
+                idx, _ = sent[key]
+                rx.setdefault(idx, {})[node_id] = (t_node, t_bus)
+    lat_node, lat_bus = [], []
+    by_index = {idx: stamp for (_, _), (idx, stamp) in sent.items()}
+    for idx, seen in rx.items():
+        if len(seen) == 2:
+            lat_node.append(max(t for t, _ in seen.values()) - by_index[idx])
+            lat_bus.append(max(b for _, b in seen.values()) - by_index[idx])
+    period = 1.0 / rate
+    jit = []  # consecutive measured commands of each axis (arming and stop excluded)
+    for node_id in per_axis:
+        times = [rx[i][node_id][0] for i in sorted(rx) if node_id in rx[i]
+                 and i - 1 in rx and node_id in rx[i - 1]]
+        prev = [rx[i - 1][node_id][0] for i in sorted(rx) if node_id in rx[i]
+                and i - 1 in rx and node_id in rx[i - 1]]
+        jit.extend(np.abs(np.asarray(times) - np.asarray(prev) - period).tolist())
+    src_jit = np.abs(np.diff(np.asarray(arrivals)) - period).tolist()
+    ms = 1e3
+    return {
+        "level": "driver (bearing frame in -> both Set_Input_Vel; no estimation/control)",
+        "transport": "socketcand 127.0.0.1 (python-can stock client, tcp_tune)",
+        "rate_hz": rate, "seconds": seconds, "frames": len(arrivals),
+        "matched": len(lat_node),
+        "latency_bus_ms": {"p50": _pct(lat_bus, 50) * ms, "p99": _pct(lat_bus, 99) * ms,
+                           "max": _pct(lat_bus, 100) * ms},
+        "latency_node_ms": {"p50": _pct(lat_node, 50) * ms, "p99": _pct(lat_node, 99) * ms,
+                            "max": _pct(lat_node, 100) * ms},
+        "command_jitter_ms": {"p50": _pct(jit, 50) * ms, "p99": _pct(jit, 99) * ms,
+                              "max": _pct(jit, 100) * ms},
+        "bearing_jitter_at_controller_ms": {"p50": _pct(src_jit, 50) * ms,
+                                            "p99": _pct(src_jit, 99) * ms},
+        "driver_error": errors,
+        "goal_p99_ms": GOAL_P99_MS,
+        "goal_met": bool(_pct(lat_node, 99) * ms <= GOAL_P99_MS),
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--rate", type=float, default=50.0)
+    p.add_argument("--landmarks", type=int, default=60)
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    res = run(args.seconds, args.rate, args.landmarks)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(f"CAN path, {res['level']}")
+        print(f"{res['transport']}, {res['rate_hz']:g} Hz, {res['frames']} frames, "
+              f"{res['matched']} matched")
+        print(f"{'metric':44s} {'p50':>8s} {'p99':>8s} {'max':>8s}")
+        for key, label in (("latency_bus_ms", "latency frame -> both cmds on bus (ms)"),
+                           ("latency_node_ms", "latency frame -> both cmds at node (ms)"),
+                           ("command_jitter_ms", "command jitter at node |dt-T| (ms)")):
+            r = res[key]
+            print(f"{label:44s} {r['p50']:8.3f} {r['p99']:8.3f} {r['max']:8.3f}")
+        r = res["bearing_jitter_at_controller_ms"]
+        print(f"{'bearing jitter at controller |dt-T| (ms)':44s} {r['p50']:8.3f} {r['p99']:8.3f}")
+        print(f"goal p99 <= {GOAL_P99_MS} ms: {'met' if res['goal_met'] else 'NOT met'}")
+    return 0 if res["matched"] > 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

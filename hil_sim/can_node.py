@@ -1,0 +1,434 @@
+"""The HIL base node: two simulated ODrive axes on a CAN bus, driving the shared plant.
+
+`BaseNode` is the pure core (no clock, no I/O): CANSimple commands in (`handle`), time
+advanced explicitly (`advance(now)` steps both `hil_sim.odrive_axis.OdriveAxis` models
+and the `hil_sim.plant.Unicycle`, and returns the frames due: heartbeats every
+``heartbeat_period``, encoder estimates every ``encoder_period``). Wheel speeds become
+(v, w) through `firmware_py.kinematics.body_velocity` with the robot geometry and wheel
+directions of `firmware_py.supervisor.RobotConfig`. Garbage frames for our node ids
+(wrong DLC, unknown cmd ids, NaN floats) are counted and ignored.
+
+`main` is the process (``python -m hil_sim.can_node``): it optionally serves the bus
+itself (`hil_sim.socketcand_server`, default when the interface is socketcand and no
+external server is named), connects with python-can like any other client, publishes
+bearing frames of a seeded landmark world over UDP (`drivers.bearing_udp`) at
+``bearing_rate``, records the bus with python-can's own writers (``--record-can
+FILE.log|.asc|.blf``), writes ground truth (``--truth-log FILE.csv``), the receive times
+of every Set_Input_Vel (``--cmd-log FILE.csv``) and a final JSON summary
+(``--stats FILE``, also printed as ``STATS {...}``). It prints ``READY {...}`` (JSON with
+the bus port) once it is on the bus. SIGTERM/SIGINT: clean exit; SIGUSR1: heartbeats
+off/on (to test the controller's heartbeat timeout).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import signal
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import can
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from drivers import cansimple as cs
+from drivers.bearing_udp import BearingUdpSender
+from drivers.odrive_can import CanTransportConfig, make_bus
+from firmware_py.kinematics import body_velocity
+from firmware_py.supervisor import RobotConfig
+from hil_sim.odrive_axis import AxisConfig, OdriveAxis
+from hil_sim.plant import PlantConfig, Unicycle
+from hil_sim.sensor import BearingSensor, SensorConfig
+from hil_sim.world import LandmarkWorld, WorldConfig
+
+
+class CanNodeConfig(BaseModel):
+    """The simulated base node (YAML section ``node``).
+
+    heartbeat_period: s between heartbeats of each axis (ODrive: 100 ms).
+    encoder_period:   s between encoder estimates of each axis (10 ms).
+    max_substep:      s, longest physics step (substeps between events).
+    bearing_rate:     Hz of published bearing frames (0: none).
+    bearing_host, bearing_port: where bearing frames go (UDP, None: not published).
+    truth_period:     s between ground-truth log rows.
+    initial:          initial pose (x m, z m, phi rad).
+    seed:             seed of the world, the sensor and the encoder noise.
+    time_scale:       simulated seconds per wall second.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    heartbeat_period: float = Field(default=0.1, gt=0.0, le=10.0)
+    encoder_period: float = Field(default=0.01, gt=0.0, le=10.0)
+    max_substep: float = Field(default=0.002, gt=0.0, le=0.1)
+    bearing_rate: float = Field(default=50.0, ge=0.0, le=1000.0)
+    bearing_host: str = "127.0.0.1"
+    bearing_port: int | None = Field(default=None, ge=1, le=65535)
+    truth_period: float = Field(default=0.02, gt=0.0)
+    initial: tuple[float, float, float] = (0.5, -1.4, 0.0)
+    seed: int = Field(default=1, ge=0)
+    time_scale: float = Field(default=1.0, gt=0.0, le=100.0)
+    axis: AxisConfig = AxisConfig()
+
+
+class NodeFileConfig(BaseModel):
+    """A node YAML file: sections ``can``, ``robot``, ``node``, ``plant``, ``world``, ``sensor``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    can: CanTransportConfig = CanTransportConfig()
+    robot: RobotConfig = RobotConfig()
+    node: CanNodeConfig = CanNodeConfig()
+    plant: PlantConfig = PlantConfig()
+    world: WorldConfig = WorldConfig(landmarks=60, min_radius=1.5, max_radius=6.0,
+                                     clearance=0.3)
+    sensor: SensorConfig = SensorConfig()
+
+
+class BaseNode:
+    """Two axes + the plant; pure: time only moves through `advance(now)`."""
+
+    def __init__(self, can_config: CanTransportConfig, robot: RobotConfig,
+                 config: CanNodeConfig | None = None, plant_config: PlantConfig | None = None,
+                 rng: np.random.Generator | None = None, t0: float = 0.0):
+        self.config = config or CanNodeConfig()
+        self.robot = robot
+        self.rng = rng if rng is not None else np.random.default_rng(self.config.seed)
+        self.t = float(t0)
+        self.node_ids = (can_config.left_node_id, can_config.right_node_id)
+        self.directions = (robot.left_wheel_direction, robot.right_wheel_direction)
+        self.axes = {nid: OdriveAxis(self.config.axis, t0) for nid in self.node_ids}
+        self.plant = Unicycle(self.config.initial, plant_config)
+        self.counters: Counter = Counter()
+        self.heartbeats_enabled = True
+        self._next_hb = self.t
+        self._next_enc = self.t
+        self.body = (0.0, 0.0)
+
+    def axis(self, side: str) -> OdriveAxis:
+        return self.axes[self.node_ids[0 if side == "left" else 1]]
+
+    # bus in ---------------------------------------------------------------------------
+
+    def handle(self, msg: can.Message) -> cs.CanSimpleMessage | None:
+        """Apply one received frame at the current time; returns it decoded (None: ignored)."""
+        if msg.is_error_frame or msg.is_extended_id:
+            self.counters["foreign"] += 1
+            return None
+        node_id, _ = cs.split_id(msg.arbitration_id)
+        if node_id not in self.axes:
+            self.counters["foreign"] += 1
+            return None
+        try:
+            decoded = cs.decode(msg)
+        except cs.CanSimpleError as exc:
+            self.counters["garbage"] += 1
+            self.counters[f"garbage_{exc.reason}"] += 1
+            return None
+        axis = self.axes[node_id]
+        sig = decoded.signals
+        self.counters[f"rx_{cs.MESSAGE_NAMES[decoded.cmd]}"] += 1
+        if decoded.cmd == cs.Cmd.SET_INPUT_VEL:
+            axis.set_input_vel(sig["Input_Vel"], sig["Input_Torque_FF"])
+        elif decoded.cmd == cs.Cmd.SET_AXIS_STATE:
+            if not axis.request_state(sig["Axis_Requested_State"]):
+                self.counters["refused_state_requests"] += 1
+        elif decoded.cmd == cs.Cmd.SET_CONTROLLER_MODE:
+            axis.set_controller_mode(sig["Control_Mode"], sig["Input_Mode"])
+        elif decoded.cmd == cs.Cmd.CLEAR_ERRORS:
+            axis.clear_errors()
+        elif decoded.cmd == cs.Cmd.ESTOP:
+            axis.estop()
+        else:  # a heartbeat / estimate claiming to be one of our axes: a bus conflict
+            self.counters["conflicting_status"] += 1
+            return None
+        return decoded
+
+    # time -----------------------------------------------------------------------------
+
+    def _step_physics(self, dt: float) -> None:
+        mean = [self.axes[n].step(dt) / dt * d for n, d in zip(self.node_ids, self.directions)]
+        r = self.robot
+        v, w = body_velocity(mean[0], mean[1], r.wheel_radius, r.wheel_separation, r.gear_ratio)
+        self.body = (v, w)
+        self.plant.step(v, w, dt)
+
+    def advance(self, now: float) -> list[can.Message]:
+        """Step everything to time now (s); returns the frames due meanwhile, in order."""
+        out: list[can.Message] = []
+        if not math.isfinite(now):
+            raise ValueError(f"now must be finite, got {now}")
+        while self.t < now:
+            next_event = min(self._next_hb, self._next_enc, now)
+            dt = min(next_event - self.t, self.config.max_substep)
+            if dt > 1e-9:
+                self._step_physics(dt)
+                self.t += dt
+            if self.t >= self._next_hb - 1e-9:
+                self._emit_heartbeats(out)
+            if self.t >= self._next_enc - 1e-9:
+                self._emit_estimates(out)
+            if dt <= 1e-9 and next_event >= now:
+                break
+        return out
+
+    def _emit_heartbeats(self, out: list[can.Message]) -> None:
+        period = self.config.heartbeat_period
+        self._next_hb = max(self._next_hb + period, self.t + 0.5 * period)
+        if not self.heartbeats_enabled:
+            return
+        for n in self.node_ids:
+            a = self.axes[n]
+            out.append(cs.heartbeat(n, a.error, int(a.state)))
+            self.counters["tx_heartbeat"] += 1
+
+    def _emit_estimates(self, out: list[can.Message]) -> None:
+        period = self.config.encoder_period
+        self._next_enc = max(self._next_enc + period, self.t + 0.5 * period)
+        for n in self.node_ids:
+            pos, vel = self.axes[n].estimates(self.rng)
+            out.append(cs.encoder_estimates(n, pos, vel))
+            self.counters["tx_encoder"] += 1
+
+    def snapshot(self) -> dict:
+        """Ground truth now: pose, body velocity, axis states."""
+        x, z, phi = self.plant.pose
+        left, right = (self.axes[n] for n in self.node_ids)
+        return {"t": self.t, "x": x, "z": z, "phi": phi, "v": self.body[0], "w": self.body[1],
+                "left_vel": left.vel, "right_vel": right.vel,
+                "left_state": int(left.state), "right_state": int(right.state),
+                "left_error": left.error, "right_error": right.error}
+
+
+# ------------------------------------------------------------------------------ process
+
+
+def _parse_pose(text: str) -> tuple[float, float, float]:
+    try:
+        x, z, phi_deg = (float(p) for p in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"pose must be x,z,phi_deg, got {text!r}") from None
+    if not all(math.isfinite(v) for v in (x, z, phi_deg)):
+        raise argparse.ArgumentTypeError(f"pose must be finite, got {text!r}")
+    return x, z, math.radians(phi_deg)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m hil_sim.can_node",
+                                description="Simulated ODrive base on a CAN bus.")
+    p.add_argument("--config", type=Path, help="YAML with sections can/robot/node/plant/world/sensor")
+    p.add_argument("--interface", help="python-can interface (default from config: socketcand)")
+    p.add_argument("--channel")
+    p.add_argument("--host")
+    p.add_argument("--port", type=int, help="socketcand port (0 with --serve: ephemeral)")
+    p.add_argument("--serve", dest="serve", action="store_true", default=None,
+                   help="serve the socketcand bus in this process (default for socketcand)")
+    p.add_argument("--no-serve", dest="serve", action="store_false")
+    p.add_argument("--initial", type=_parse_pose, help="x,z,phi_deg")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--landmarks", type=int)
+    p.add_argument("--noise-deg", type=float)
+    p.add_argument("--outlier-ratio", type=float)
+    p.add_argument("--bearing-udp", help="HOST:PORT to publish bearing frames to")
+    p.add_argument("--bearing-rate", type=float, help="Hz")
+    p.add_argument("--time-scale", type=float)
+    p.add_argument("--record-can", type=Path, help=".log/.asc/.blf (python-can writers)")
+    p.add_argument("--truth-log", type=Path, help="ground truth CSV")
+    p.add_argument("--cmd-log", type=Path, help="CSV of Set_Input_Vel receive times")
+    p.add_argument("--stats", type=Path, help="final JSON summary")
+    p.add_argument("--duration", type=float, help="exit after this many wall seconds")
+    p.add_argument("--target-view", type=Path,
+                   help="write the target view (measured at the origin, heading 0; no "
+                        "outliers) as a firmware_py.config target view JSON file")
+    return p
+
+
+def load_config(args: argparse.Namespace) -> NodeFileConfig:
+    """File config (if any) with the command-line overrides applied; raises ValueError."""
+    raw = {}
+    if args.config is not None:
+        raw = yaml.safe_load(args.config.read_text()) or {}
+        if not isinstance(raw, dict):
+            raise ValueError(f"{args.config}: top level must be a mapping")
+    try:
+        cfg = NodeFileConfig.model_validate(raw)
+        d = cfg.model_dump()
+        for key, section, field in (("interface", "can", "interface"), ("channel", "can", "channel"),
+                                    ("host", "can", "host"), ("port", "can", "port"),
+                                    ("seed", "node", "seed"), ("landmarks", "world", "landmarks"),
+                                    ("noise_deg", "sensor", "noise_deg"),
+                                    ("outlier_ratio", "sensor", "outlier_ratio"),
+                                    ("bearing_rate", "node", "bearing_rate"),
+                                    ("time_scale", "node", "time_scale"),
+                                    ("initial", "node", "initial")):
+            value = getattr(args, key)
+            if value is not None:
+                d[section][field] = value
+        if args.bearing_udp:
+            host, _, port = args.bearing_udp.rpartition(":")
+            d["node"]["bearing_host"], d["node"]["bearing_port"] = host or "127.0.0.1", int(port)
+        serving = args.serve if args.serve is not None else d["can"]["interface"] == "socketcand"
+        if serving and d["can"]["port"] == 0:
+            d["can"]["port"] = 1  # placeholder; replaced by the bound port
+        return NodeFileConfig.model_validate(d)
+    except (ValidationError, ValueError) as exc:
+        raise ValueError(str(exc)) from None
+
+
+class _Recorder:
+    """Bus traffic to a python-can writer (None: disabled)."""
+
+    def __init__(self, path: Path | None):
+        self.logger = can.Logger(str(path)) if path is not None else None
+
+    def __call__(self, msg: can.Message) -> None:
+        if self.logger is not None:
+            self.logger(msg)
+
+    def stop(self) -> None:
+        if self.logger is not None:
+            self.logger.stop()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = load_config(args)
+    except (OSError, ValueError, yaml.YAMLError) as exc:
+        print(f"can_node: bad configuration: {exc}", file=sys.stderr)
+        return 2
+    serving = args.serve if args.serve is not None else cfg.can.interface == "socketcand"
+    server = None
+    can_cfg = cfg.can
+    if serving:
+        from hil_sim.socketcand_server import SocketcandServer
+        port = 0 if args.port == 0 else cfg.can.port
+        server = SocketcandServer(cfg.can.host, port)
+        try:
+            server.start()
+        except OSError as exc:
+            print(f"can_node: cannot serve socketcand on {cfg.can.host}:{port}: {exc}",
+                  file=sys.stderr)
+            return 2
+        can_cfg = cfg.can.model_copy(update={"port": server.port})
+    try:
+        bus = make_bus(can_cfg)
+    except Exception as exc:  # noqa: BLE001 - any failure to join the bus ends the process
+        print(f"can_node: cannot open the bus: {type(exc).__name__}: {exc}", file=sys.stderr)
+        if server:
+            server.stop()
+        return 1
+
+    ncfg = cfg.node
+    root = np.random.default_rng(ncfg.seed)
+    world_rng, sensor_rng, enc_rng = root.spawn(3)
+    node = BaseNode(can_cfg, cfg.robot, ncfg, cfg.plant, rng=enc_rng)
+    x0, z0, _ = ncfg.initial
+    world = LandmarkWorld.random(world_rng, cfg.world, path=[(x0, z0), (0.0, 0.0)])
+    sensor = BearingSensor(world, cfg.sensor, rng=sensor_rng)
+    if args.target_view is not None:
+        from firmware_py.config import save_target_view
+        save_target_view(args.target_view, sensor.measure((0.0, 0.0, 0.0), outliers=False))
+    sender = (BearingUdpSender(ncfg.bearing_host, ncfg.bearing_port)
+              if ncfg.bearing_port is not None and ncfg.bearing_rate > 0 else None)
+    record = _Recorder(args.record_can)
+    truth_file = open(args.truth_log, "w", newline="") if args.truth_log else None
+    truth = csv.writer(truth_file) if truth_file else None
+    cmd_file = open(args.cmd_log, "w", newline="") if args.cmd_log else None
+    cmds = csv.writer(cmd_file) if cmd_file else None
+    if truth:
+        truth.writerow(list(node.snapshot().keys()))
+    if cmds:
+        cmds.writerow(["rx_wall", "bus_stamp", "arb_id", "data"])
+
+    running = [True]
+
+    def _term(signum, frame):
+        running[0] = False
+
+    def _toggle(signum, frame):
+        node.heartbeats_enabled = not node.heartbeats_enabled
+
+    signal.signal(signal.SIGTERM, _term)
+    signal.signal(signal.SIGINT, _term)
+    signal.signal(signal.SIGUSR1, _toggle)
+
+    wall0 = time.monotonic()
+
+    def clock() -> float:
+        return (time.monotonic() - wall0) * ncfg.time_scale
+
+    bearing_period = 1.0 / ncfg.bearing_rate if ncfg.bearing_rate > 0 else math.inf
+    next_bearing = 0.0
+    next_truth = 0.0
+    exit_code = 0
+    print("READY " + json.dumps({"port": can_cfg.port, "interface": can_cfg.interface,
+                                 "channel": can_cfg.channel, "landmarks": len(world)}),
+          flush=True)
+
+    def send(frames: list[can.Message]) -> None:
+        for m in frames:
+            bus.send(m)
+            m.timestamp = time.time()
+            m.is_rx = False
+            record(m)
+
+    try:
+        while running[0]:
+            if args.duration is not None and time.monotonic() - wall0 > args.duration:
+                break
+            now = clock()
+            wait = min(node._next_enc, node._next_hb, next_bearing) - now
+            msg = bus.recv(timeout=max(0.0, min(wait / ncfg.time_scale, 0.01)))
+            rx_wall = time.time()
+            now = clock()
+            send(node.advance(now))
+            while msg is not None:
+                record(msg)
+                decoded = node.handle(msg)
+                if cmds and decoded is not None and decoded.cmd == cs.Cmd.SET_INPUT_VEL:
+                    cmds.writerow([f"{rx_wall:.6f}", f"{msg.timestamp:.6f}",
+                                   f"{msg.arbitration_id:03x}", msg.data.hex()])
+                msg = bus.recv(timeout=0.0)
+                rx_wall = time.time()
+            if sender is not None and now >= next_bearing:
+                next_bearing = max(next_bearing + bearing_period, now - bearing_period)
+                frame = sensor.measure(node.plant.pose, stamp=now)
+                sender.send(frame, age=0.0)
+                node.counters["tx_bearing_frames"] += 1
+            if truth and now >= next_truth:
+                next_truth = max(next_truth + ncfg.truth_period, now)
+                truth.writerow(list(node.snapshot().values()))
+    except (OSError, can.CanError) as exc:
+        print(f"can_node: bus lost: {type(exc).__name__}: {exc}", file=sys.stderr)
+        exit_code = 1
+    finally:
+        stats = {"counters": dict(node.counters), "truth": node.snapshot(),
+                 "server": dict(server.stats) if server else None}
+        line = json.dumps(stats)
+        print("STATS " + line, flush=True)
+        if args.stats:
+            args.stats.write_text(line)
+        record.stop()
+        for f in (truth_file, cmd_file):
+            if f:
+                f.close()
+        if sender:
+            sender.close()
+        try:
+            bus.shutdown()
+        except Exception:  # noqa: BLE001
+            pass
+        if server:
+            server.stop()
+    return exit_code
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
