@@ -1,0 +1,770 @@
+"""MAVLink base driver for an ArduPilot Rover autopilot (pymavlink, MAVLink 2).
+
+The controller is an onboard computer on the vehicle's MAVLink network. It sends its
+own HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER, 1 Hz), waits for the vehicle's
+heartbeat, checks that the vehicle is an ArduPilot Rover, switches it to GUIDED
+(COMMAND_LONG MAV_CMD_DO_SET_MODE, custom mode 15), arms it
+(MAV_CMD_COMPONENT_ARM_DISARM), checking each COMMAND_ACK (with retries), then
+streams one SET_POSITION_TARGET_LOCAL_NED per loop cycle in MAV_FRAME_BODY_NED with
+the type mask "velocity + yaw rate" (1511 = 0x5E7).
+
+Everything is non-blocking: `arm(now)` and `poll(now)` advance a small state machine
+(wait heartbeat -> set GUIDED -> arm -> confirm by heartbeat -> ready) on the loop's
+clock `now` (s); no call waits on I/O.
+
+Frame mapping (docs/mavlink.md, tested in tests/test_mavlink_rover.py):
+* paper: v along the body forward axis (m/s); w = phi' > 0 turns counter-clockwise seen
+  from above (NOTES §1, drivers.base).
+* MAVLink body frame FRD / NED: yaw rate > 0 turns clockwise seen from above (heading
+  towards east from north). Hence vx = v, vy = 0, yaw_rate = -w.
+* world: north = z, east = x, yaw = -phi (`pose_to_ned` / `ned_to_pose`).
+
+Supported autopilot: ArduPilot Rover only (MAV_AUTOPILOT_ARDUPILOTMEGA with
+MAV_TYPE_GROUND_ROVER). Any other vehicle is refused with a clear error: PX4's
+differential rover ignores the yaw rate of offboard velocity setpoints, so the
+control law's w would be lost.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import struct
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from drivers.base import BaseDriver, BaseFeedback, DriverError
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402  (MAVLINK20 must be set before the import)
+
+
+def ensure_mavlink2():
+    """Make pymavlink's active dialect MAVLink 2 (even if imported earlier without
+    MAVLINK20) and return the dialect module."""
+    if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
+        os.environ["MAVLINK20"] = "1"
+        mavutil.set_dialect(mavutil.current_dialect)
+    return mavutil.mavlink
+
+
+mavlink = ensure_mavlink2()
+
+#: ArduPilot Rover custom modes (ArduPilot Rover/mode.h).
+ROVER_MODES: dict[str, int] = {
+    "MANUAL": 0, "ACRO": 1, "STEERING": 3, "HOLD": 4, "LOITER": 5, "FOLLOW": 6,
+    "SIMPLE": 7, "DOCK": 8, "CIRCLE": 9, "AUTO": 10, "RTL": 11, "SMART_RTL": 12,
+    "GUIDED": 15, "INITIALISING": 16,
+}
+ROVER_MODE_NAMES: dict[int, str] = {v: k for k, v in ROVER_MODES.items()}
+
+#: POSITION_TARGET_TYPEMASK "velocity + yaw rate": ignore x, y, z, vz, afx, afy, afz, yaw
+#: (1 + 2 + 4 + 32 + 64 + 128 + 256 + 1024 = 1511 = 0x5E7; Rover's documented "Vel+Yaw Rate").
+TYPE_MASK_VELOCITY_YAW_RATE = (
+    mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
+    | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+)
+
+#: COMMAND_ACK results that end an attempt (no retry): the vehicle said no.
+_REFUSALS = (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_FAILED,
+             mavlink.MAV_RESULT_UNSUPPORTED)
+_MAX_MESSAGES_PER_POLL = 2000
+STATUSTEXT_LEN = 50
+
+
+def result_name(result: int) -> str:
+    """'DENIED' for MAV_RESULT_DENIED, etc."""
+    entry = mavlink.enums["MAV_RESULT"].get(int(result))
+    return entry.name.replace("MAV_RESULT_", "") if entry else f"result {result}"
+
+
+def enum_name(enum: str, value: int, prefix: str) -> str:
+    entry = mavlink.enums[enum].get(int(value))
+    return entry.name.replace(prefix, "") if entry else str(value)
+
+
+def mode_name(custom_mode: int) -> str:
+    """Rover mode name of a custom mode number ('GUIDED' for 15, 'mode 42' if unknown)."""
+    return ROVER_MODE_NAMES.get(int(custom_mode), f"mode {custom_mode}")
+
+
+# --------------------------------------------------------------------- frame mapping
+def body_ned_command(v: float, w: float) -> tuple[float, float]:
+    """Paper (v m/s, w rad/s CCW from above) -> MAVLink BODY_NED (vx m/s, yaw_rate rad/s,
+    clockwise from above). Non-finite values mean zero."""
+    v = float(v) if math.isfinite(v) else 0.0
+    w = float(w) if math.isfinite(w) else 0.0
+    return v, -w
+
+
+def paper_velocity(vx_forward: float, yaw_rate: float) -> tuple[float, float]:
+    """Inverse of `body_ned_command`: MAVLink (forward m/s, yaw rate rad/s) -> (v, w)."""
+    return float(vx_forward), -float(yaw_rate)
+
+
+def pose_to_ned(x: float, z: float, phi: float) -> tuple[float, float, float]:
+    """Paper pose (x m, z m, phi rad) -> (north m, east m, yaw rad in (-pi, pi])."""
+    yaw = -phi
+    return float(z), float(x), math.pi - (math.pi - yaw) % (2.0 * math.pi)
+
+
+def ned_to_pose(north: float, east: float, yaw: float) -> tuple[float, float, float]:
+    """(north m, east m, yaw rad) -> paper pose (x m, z m, phi rad)."""
+    return float(east), float(north), -float(yaw)
+
+
+# --------------------------------------------------------------------- configuration
+_CONN_RE = re.compile(r"^(udpin|udpout|udp|tcp|tcpin):([A-Za-z0-9_.\-]+):(\d{1,5})$")
+
+
+class MavlinkTransportConfig(BaseModel):
+    """MAVLink link to an ArduPilot Rover (the `mavlink` transport section).
+
+    connection:         pymavlink connection string: `udpin:HOST:PORT` (listen; default,
+                        where SITL/MAVProxy send), `udpout:HOST:PORT`, `tcp:HOST:PORT`,
+                        `tcpin:HOST:PORT`, or a serial device (`/dev/ttyACM0`, `COM3`).
+    baud:               serial baud rate, bit/s (serial devices only).
+    source_system:      our system id (a companion computer normally shares the vehicle's).
+    source_component:   our component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER).
+    target_system:      the vehicle's system id; messages from other systems are ignored.
+    target_component:   the autopilot's component id (1 = MAV_COMP_ID_AUTOPILOT1).
+    heartbeat_rate:     our HEARTBEAT rate, Hz.
+    heartbeat_timeout:  s to wait for the first vehicle heartbeat after `arm`.
+    link_timeout:       s without a vehicle heartbeat before the link is declared lost.
+    ack_timeout:        s to wait for a COMMAND_ACK before resending the command.
+    command_retries:    resends of an unanswered or temporarily rejected command.
+    guided_mode:        custom mode number of GUIDED (Rover: 15).
+    hold_mode:          custom mode number asked for on stop (Rover HOLD: 4).
+    signing_key:        MAVLink 2 signing secret, 64 hex digits (32 bytes); None: unsigned.
+    signing_link_id:    link id put in our signatures (0..255).
+    record_tlog:        path of a .tlog recording every message sent and received; None: off.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    connection: str = "udpin:127.0.0.1:14550"
+    baud: int = Field(default=115200, ge=1200, le=12_000_000)
+    source_system: int = Field(default=1, ge=1, le=255)
+    source_component: int = Field(default=191, ge=1, le=255)
+    target_system: int = Field(default=1, ge=1, le=255)
+    target_component: int = Field(default=1, ge=1, le=255)
+    heartbeat_rate: float = Field(default=1.0, gt=0.0, le=50.0)
+    heartbeat_timeout: float = Field(default=10.0, gt=0.0, le=600.0)
+    link_timeout: float = Field(default=3.0, gt=0.0, le=60.0)
+    ack_timeout: float = Field(default=1.0, gt=0.0, le=30.0)
+    command_retries: int = Field(default=3, ge=0, le=20)
+    guided_mode: int = Field(default=ROVER_MODES["GUIDED"], ge=0, le=255)
+    hold_mode: int = Field(default=ROVER_MODES["HOLD"], ge=0, le=255)
+    signing_key: str | None = None
+    signing_link_id: int = Field(default=1, ge=0, le=255)
+    record_tlog: str | None = None
+
+    @field_validator("connection")
+    @classmethod
+    def _connection(cls, value: str) -> str:
+        value = value.strip()
+        m = _CONN_RE.match(value)
+        if m:
+            if not 0 < int(m.group(3)) < 65536:
+                raise ValueError(f"port out of range in {value!r}")
+            return value
+        if re.match(r"^(/dev/\S+|COM\d+)$", value):
+            return value
+        raise ValueError(
+            f"connection {value!r} is not udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+            "tcpin:HOST:PORT or a serial device (/dev/..., COMn)")
+
+    @field_validator("signing_key")
+    @classmethod
+    def _key(cls, value: str | None) -> str | None:
+        if value is None:
+            return None
+        value = value.strip()
+        if not re.fullmatch(r"[0-9a-fA-F]{64}", value):
+            raise ValueError("signing_key must be 64 hex digits (a 32-byte secret)")
+        return value.lower()
+
+    @property
+    def signing_secret(self) -> bytes | None:
+        return bytes.fromhex(self.signing_key) if self.signing_key else None
+
+
+def open_connection(config: MavlinkTransportConfig):
+    """The single place that turns the configured transport string into a pymavlink
+    connection. Raises `DriverError` when it cannot be opened."""
+    ensure_mavlink2()
+    try:
+        conn = mavutil.mavlink_connection(
+            config.connection, baud=config.baud, source_system=config.source_system,
+            source_component=config.source_component, retries=1, reconnect_delay=0.2)
+    except Exception as exc:  # socket/serial errors come in many types
+        raise DriverError(f"cannot open MAVLink connection {config.connection!r}: {exc}") from None
+    # this link speaks MAVLink 2 from the first byte (no auto-detection)
+    conn.first_byte = False
+    conn.WIRE_PROTOCOL_VERSION = "2.0"
+    if config.signing_secret is not None:
+        conn.setup_signing(config.signing_secret, sign_outgoing=True,
+                           allow_unsigned_callback=None, link_id=config.signing_link_id)
+    return conn
+
+
+class TlogWriter:
+    """Writes a .tlog: each record is an 8-byte big-endian time (us since the epoch)
+    followed by one MAVLink packet, the format mavlogdump.py and MAVExplorer read."""
+
+    def __init__(self, path: str, wall_clock: Callable[[], float] = time.time):
+        try:
+            self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
+        except OSError as exc:
+            raise DriverError(f"cannot write tlog {path!r}: {exc}") from None
+        self._clock = wall_clock
+        self.records = 0
+
+    def write(self, packet: bytes) -> None:
+        if self._file is None or not packet:
+            return
+        usec = int(self._clock() * 1.0e6) & ~3
+        self._file.write(struct.pack(">Q", usec) + bytes(packet))
+        self.records += 1
+
+    def flush(self) -> None:
+        if self._file is not None:
+            self._file.flush()
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+def _reset_parser(mav) -> int:
+    """Drop whatever the parser holds (an incomplete packet); returns the bytes dropped."""
+    dropped = mav.buf_len()
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+    return dropped
+
+
+def drain(conn, handle: Callable, limit: int = _MAX_MESSAGES_PER_POLL) -> int:
+    """Read every message pending on `conn` without blocking and pass each to
+    `handle(msg)` (BAD_DATA included); returns how many datagrams/messages were read.
+
+    UDP: a MAVLink packet never spans datagrams, so each datagram is parsed on its own
+    and an incomplete packet left by one (garbage, truncation) is dropped instead of
+    swallowing the next datagram's valid packets. Streams (TCP, serial) are parsed
+    continuously by pymavlink's `recv_msg`.
+    """
+    count = 0
+    if isinstance(conn, mavutil.mavudp):
+        while count < limit:
+            data = conn.recv()
+            if not data:
+                break
+            count += 1
+            mav = conn.mav
+            if mav.buf_len():
+                _reset_parser(mav)
+            try:
+                msgs = mav.parse_buffer(data) or []
+            except Exception:  # noqa: BLE001 - a corrupt packet must not kill the link
+                _reset_parser(mav)
+                continue
+            for msg in msgs:
+                if msg.get_type() != "BAD_DATA":
+                    conn.post_message(msg)
+                handle(msg)
+        return count
+    while count < limit:
+        try:
+            msg = conn.recv_msg()
+        except Exception:  # noqa: BLE001 - a corrupt packet must not kill the link
+            _reset_parser(conn.mav)
+            break
+        if msg is None:
+            break
+        count += 1
+        handle(msg)
+    return count
+
+
+# --------------------------------------------------------------------- driver
+CLOSED, IDLE, WAIT_HEARTBEAT, SET_MODE, ARMING, CONFIRM, READY, STOPPED, FAULT = (
+    "closed", "idle", "wait_heartbeat", "set_mode", "arming", "confirm", "ready",
+    "stopped", "fault")
+
+
+@dataclass
+class _Pending:
+    """A COMMAND_LONG awaiting its COMMAND_ACK."""
+
+    command: int
+    params: tuple[float, ...]
+    what: str
+    sent_at: float
+    attempts: int = 1
+
+
+class MavlinkRoverDriver(BaseDriver):
+    """ArduPilot Rover in GUIDED mode as a `BaseDriver` (see the module docstring).
+
+    `connection_factory(config)` and `wall_clock()` (s since the epoch, tlog stamps only)
+    can be injected for tests; `now` arguments are the loop clock (s).
+    """
+
+    def __init__(self, config: MavlinkTransportConfig | None = None, *,
+                 connection_factory: Callable = open_connection,
+                 wall_clock: Callable[[], float] = time.time):
+        self.config = config or MavlinkTransportConfig()
+        self._factory = connection_factory
+        self._wall = wall_clock
+        self._conn = None
+        self._tlog: TlogWriter | None = None
+        self._state = CLOSED
+        self._error: str | None = None
+        self._deadline = math.inf
+        self._pending: _Pending | None = None
+        self._last_hb_sent = -math.inf
+        self._t0: float | None = None
+        self._now = 0.0
+        self._statustext_id = 0
+        self._reset_vehicle_state()
+
+    def _reset_vehicle_state(self) -> None:
+        self._hb_seen = False
+        self._hb_after_ack = False
+        self._last_hb_rx: float | None = None
+        self._last_rx: float | None = None
+        self._vehicle_type: int | None = None
+        self._vehicle_autopilot: int | None = None
+        self._mode: int | None = None
+        self._armed = False
+        self._yaw = math.nan
+        self._yaw_rate = math.nan
+        self._ned = (math.nan, math.nan, math.nan)
+        self._ned_vel = (math.nan, math.nan)
+        self._odom_v = math.nan
+        self._odom_w = math.nan
+        self._odom_t: float | None = None
+        self._lpos_t: float | None = None
+        self.counters = {"rx": 0, "ignored_foreign": 0, "bad_data": 0, "tx_setpoints": 0,
+                         "acks": 0}
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def state(self) -> str:
+        """Enabling state: closed, idle, wait_heartbeat, set_mode, arming, confirm, ready,
+        stopped or fault."""
+        return self._state
+
+    @property
+    def connection(self):
+        """The pymavlink connection (None before `open`)."""
+        return self._conn
+
+    # ------------------------------------------------------------------ BaseDriver
+    def open(self) -> None:
+        if self._conn is not None:
+            return
+        self._conn = self._factory(self.config)
+        if self.config.record_tlog:
+            self._tlog = TlogWriter(self.config.record_tlog, self._wall)
+        self._conn.mav.set_send_callback(self._on_send)
+        self._state = IDLE
+
+    def arm(self, now: float) -> None:
+        if self._conn is None:
+            raise DriverError("MAVLink driver: open() must be called before arm()")
+        self._now = now
+        if self._t0 is None:
+            self._t0 = now
+        if self._state in (IDLE, STOPPED):
+            self._state = WAIT_HEARTBEAT
+            self._deadline = now + self.config.heartbeat_timeout
+        self._service(now)
+
+    def send_velocity(self, v: float, w: float, now: float) -> None:
+        if self._conn is None:
+            return
+        self._now = now
+        self._send_heartbeat_if_due(now)
+        if self._state != READY:
+            return
+        self._send_setpoint(*body_ned_command(v, w), now)
+
+    def poll(self, now: float) -> BaseFeedback:
+        if self._conn is not None:
+            self._now = now
+            if self._t0 is None:
+                self._t0 = now
+            self._service(now)
+        return self.feedback()
+
+    def stop(self) -> None:
+        """Zero velocity, then ask for HOLD (fire and forget; never raises)."""
+        if self._conn is None:
+            return
+        try:
+            if self._hb_seen:
+                self._send_setpoint(0.0, 0.0, self._now)
+                self._send_command(mavlink.MAV_CMD_DO_SET_MODE,
+                                   (float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+                                    float(self.config.hold_mode)), 0)
+        except Exception:  # noqa: BLE001 - stop must never raise
+            pass
+        self._pending = None
+        if self._state != CLOSED:
+            self._state = STOPPED
+        if self._tlog is not None:
+            self._tlog.flush()
+
+    def close(self) -> None:
+        if self._conn is None:
+            return
+        try:
+            self._conn.close()
+        except Exception:  # noqa: BLE001
+            pass
+        if self._tlog is not None:
+            self._tlog.close()
+            self._tlog = None
+        self._conn = None
+        self._state = CLOSED
+
+    # ------------------------------------------------------------------ extras
+    def clear(self) -> None:
+        """Clear a latched error; the next `arm` restarts the enabling sequence."""
+        self._error = None
+        self._pending = None
+        if self._state in (FAULT, STOPPED):
+            self._state = IDLE if self._conn is not None else CLOSED
+
+    def notify(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        """Send STATUSTEXT (e.g. a phase change) for the ground station. Text longer than
+        50 bytes goes out in chunks (MAVLink 2 id / chunk_seq). Never raises."""
+        if self._conn is None:
+            return
+        data = str(text).encode("ascii", "replace")
+        chunks = [data[i:i + STATUSTEXT_LEN] for i in range(0, len(data), STATUSTEXT_LEN)] or [b""]
+        msg_id = 0
+        if len(chunks) > 1:
+            self._statustext_id = self._statustext_id % 65535 + 1
+            msg_id = self._statustext_id
+        try:
+            for seq, chunk in enumerate(chunks):
+                self._conn.mav.statustext_send(int(severity), chunk, id=msg_id, chunk_seq=seq)
+        except Exception:  # noqa: BLE001
+            pass
+
+    def feedback(self) -> BaseFeedback:
+        v, w = math.nan, math.nan
+        if self._odom_t is not None and (self._lpos_t is None or self._odom_t >= self._lpos_t):
+            v, w = self._odom_v, self._odom_w
+        elif self._lpos_t is not None and math.isfinite(self._yaw):
+            vn, ve = self._ned_vel
+            v = vn * math.cos(self._yaw) + ve * math.sin(self._yaw)
+            w = paper_velocity(0.0, self._yaw_rate)[1]
+        extra = {
+            "state": self._state,
+            "mode": mode_name(self._mode) if self._mode is not None else None,
+            "armed": bool(self._armed),
+            "yaw_ned": self._yaw,
+            "position_ned": self._ned,
+            "pose_local": (ned_to_pose(self._ned[0], self._ned[1], self._yaw)
+                           if math.isfinite(self._yaw) else (math.nan,) * 3),
+            **self.counters,
+        }
+        return BaseFeedback(ready=self._state == READY, error=self._error,
+                            last_rx=self._last_rx, v=v, w=w, extra=extra)
+
+    # ------------------------------------------------------------------ internals
+    def _fault(self, text: str) -> None:
+        if self._error is None:
+            self._error = text
+        self._pending = None
+        self._state = FAULT
+
+    def _boot_ms(self, now: float) -> int:
+        t0 = self._t0 if self._t0 is not None else now
+        return int(max(0.0, now - t0) * 1000.0) & 0xFFFFFFFF
+
+    def _on_send(self, msg) -> None:
+        if self._tlog is not None:
+            self._tlog.write(msg.get_msgbuf())
+
+    def _send_heartbeat_if_due(self, now: float) -> None:
+        if now - self._last_hb_sent < 1.0 / self.config.heartbeat_rate:
+            return
+        self._last_hb_sent = now
+        self._conn.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                                      mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                      mavlink.MAV_STATE_ACTIVE)
+        if self._tlog is not None:
+            self._tlog.flush()
+
+    def _send_setpoint(self, vx: float, yaw_rate: float, now: float) -> None:
+        c = self.config
+        self._conn.mav.set_position_target_local_ned_send(
+            self._boot_ms(now), c.target_system, c.target_component,
+            mavlink.MAV_FRAME_BODY_NED, TYPE_MASK_VELOCITY_YAW_RATE,
+            0.0, 0.0, 0.0, vx, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, yaw_rate)
+        self.counters["tx_setpoints"] += 1
+
+    def _send_command(self, command: int, params: tuple[float, ...], confirmation: int) -> None:
+        p = (tuple(params) + (0.0,) * 7)[:7]
+        self._conn.mav.command_long_send(self.config.target_system, self.config.target_component,
+                                         command, confirmation & 0xFF, *p)
+
+    def _start_command(self, command: int, params: tuple[float, ...], what: str,
+                       now: float) -> None:
+        self._pending = _Pending(command, params, what, now)
+        self._send_command(command, params, 0)
+
+    def _service(self, now: float) -> None:
+        self._send_heartbeat_if_due(now)
+        try:
+            drain(self._conn, lambda m: self._handle(m, now))
+        except OSError as exc:
+            self._fault(f"MAVLink link I/O error: {exc}")
+        self._advance(now)
+
+    def _from_vehicle(self, msg) -> bool:
+        return (msg.get_srcSystem() == self.config.target_system
+                and msg.get_srcComponent() == self.config.target_component)
+
+    def _handle(self, msg, now: float) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self.counters["bad_data"] += 1
+            return
+        if self._tlog is not None:
+            self._tlog.write(msg.get_msgbuf())
+        if not self._from_vehicle(msg):
+            self.counters["ignored_foreign"] += 1
+            return
+        self.counters["rx"] += 1
+        self._last_rx = now
+        if mtype == "HEARTBEAT":
+            self._on_heartbeat(msg, now)
+        elif mtype == "COMMAND_ACK":
+            self._on_ack(msg, now)
+        elif mtype == "ATTITUDE":
+            self._yaw, self._yaw_rate = float(msg.yaw), float(msg.yawspeed)
+        elif mtype == "LOCAL_POSITION_NED":
+            self._ned = (float(msg.x), float(msg.y), float(msg.z))
+            self._ned_vel = (float(msg.vx), float(msg.vy))
+            self._lpos_t = now
+        elif mtype == "ODOMETRY":
+            if msg.child_frame_id in (mavlink.MAV_FRAME_BODY_FRD, mavlink.MAV_FRAME_BODY_NED):
+                self._odom_v, self._odom_w = paper_velocity(msg.vx, msg.yawspeed)
+                self._odom_t = now
+
+    def _on_heartbeat(self, msg, now: float) -> None:
+        self._hb_seen = True
+        self._last_hb_rx = now
+        self._vehicle_type = int(msg.type)
+        self._vehicle_autopilot = int(msg.autopilot)
+        self._mode = int(msg.custom_mode)
+        self._armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        if self._state == CONFIRM:
+            self._hb_after_ack = True
+        elif self._state == READY:
+            if self._mode != self.config.guided_mode:
+                self._fault(f"vehicle left GUIDED unexpectedly: now in {mode_name(self._mode)}")
+            elif not self._armed:
+                self._fault("vehicle disarmed unexpectedly")
+
+    def _on_ack(self, msg, now: float) -> None:
+        self.counters["acks"] += 1
+        p = self._pending
+        if p is None or msg.command != p.command:
+            return
+        tsys = getattr(msg, "target_system", 0)
+        tcomp = getattr(msg, "target_component", 0)
+        if (tsys not in (0, self.config.source_system)
+                or tcomp not in (0, self.config.source_component)):
+            return  # an answer to another system's command (e.g. a ground station's)
+        result = int(msg.result)
+        if result == mavlink.MAV_RESULT_ACCEPTED:
+            self._pending = None
+            self._command_done(now)
+        elif result == mavlink.MAV_RESULT_IN_PROGRESS:
+            p.sent_at = now
+        elif result in _REFUSALS:
+            self._fault(f"vehicle refused {p.what}: COMMAND_ACK {result_name(result)} "
+                        f"(mode {mode_name(self._mode) if self._mode is not None else '?'}, "
+                        f"{'armed' if self._armed else 'disarmed'})")
+        else:  # TEMPORARILY_REJECTED and unknown results: retry after ack_timeout
+            p.sent_at = min(p.sent_at, now - 0.5 * self.config.ack_timeout)
+
+    def _vehicle_check(self) -> str | None:
+        if self._vehicle_autopilot != mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            ap = enum_name("MAV_AUTOPILOT", self._vehicle_autopilot, "MAV_AUTOPILOT_")
+            hint = (" PX4 differential rovers ignore the yaw rate of offboard velocity "
+                    "setpoints, so the controller's w would be lost."
+                    if self._vehicle_autopilot == mavlink.MAV_AUTOPILOT_PX4 else "")
+            return (f"unsupported vehicle: autopilot {ap}; tt1d supports ArduPilot Rover "
+                    f"only.{hint}")
+        if self._vehicle_type != mavlink.MAV_TYPE_GROUND_ROVER:
+            vt = enum_name("MAV_TYPE", self._vehicle_type, "MAV_TYPE_")
+            return (f"unsupported vehicle: ArduPilot type {vt}; tt1d supports ArduPilot Rover "
+                    "(MAV_TYPE_GROUND_ROVER) only")
+        return None
+
+    def _command_done(self, now: float) -> None:
+        if self._state == SET_MODE:
+            self._begin_arming(now)
+        elif self._state == ARMING:
+            self._state = CONFIRM
+            self._hb_after_ack = False
+            self._deadline = now + self.config.link_timeout
+
+    def _begin_set_mode(self, now: float) -> None:
+        if self._mode == self.config.guided_mode:
+            self._begin_arming(now)
+            return
+        self._state = SET_MODE
+        self._start_command(mavlink.MAV_CMD_DO_SET_MODE,
+                            (float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
+                             float(self.config.guided_mode)),
+                            f"GUIDED (DO_SET_MODE custom mode {self.config.guided_mode})", now)
+
+    def _begin_arming(self, now: float) -> None:
+        self._state = ARMING
+        self._start_command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,),
+                            "to arm (COMPONENT_ARM_DISARM)", now)
+
+    def _advance(self, now: float) -> None:
+        s = self._state
+        c = self.config
+        if s in (SET_MODE, ARMING, CONFIRM, READY) and self._last_hb_rx is not None \
+                and now - self._last_hb_rx > c.link_timeout:
+            self._fault(f"MAVLink link lost: no vehicle heartbeat for "
+                        f"{now - self._last_hb_rx:.1f} s (link_timeout {c.link_timeout:g} s)")
+            return
+        if s == WAIT_HEARTBEAT:
+            if self._hb_seen:
+                problem = self._vehicle_check()
+                if problem:
+                    self._fault(problem)
+                else:
+                    self._begin_set_mode(now)
+            elif now > self._deadline:
+                hint = " and that both sides use the same signing key" if c.signing_key else ""
+                self._fault(f"no heartbeat from vehicle {c.target_system}/{c.target_component} "
+                            f"on {c.connection} within {c.heartbeat_timeout:g} s (check the "
+                            f"connection{hint})")
+        elif s in (SET_MODE, ARMING):
+            p = self._pending
+            if p is not None and now - p.sent_at >= c.ack_timeout:
+                if p.attempts > c.command_retries:
+                    hint = " (check the signing key)" if c.signing_key else ""
+                    self._fault(f"no COMMAND_ACK accepting {p.what} after {p.attempts} "
+                                f"attempts{hint}")
+                    return
+                p.attempts += 1
+                p.sent_at = now
+                self._send_command(p.command, p.params, p.attempts - 1)
+        elif s == CONFIRM:
+            if self._hb_after_ack:
+                if self._mode != c.guided_mode:
+                    self._fault(f"vehicle accepted GUIDED but reports {mode_name(self._mode)}")
+                elif not self._armed:
+                    self._fault("vehicle acknowledged arming but reports disarmed")
+                else:
+                    self._state = READY
+            elif now > self._deadline:
+                self._fault("no heartbeat confirming GUIDED and armed")
+
+
+# --------------------------------------------------------------------- command line
+def main(argv=None) -> int:
+    """Drive a constant (v, w) through the link: a smoke test and the cross-process test
+    controller. Prints one JSON line per event and per status period; exit 0 when the
+    run completes, 1 on a driver fault, 2 on bad usage."""
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(prog="python -m drivers.mavlink_rover",
+                                 description=main.__doc__)
+    ap.add_argument("--connection", default=MavlinkTransportConfig().connection)
+    ap.add_argument("--signing-key", default=None)
+    ap.add_argument("--link-timeout", type=float, default=3.0)
+    ap.add_argument("--heartbeat-timeout", type=float, default=10.0)
+    ap.add_argument("--ack-timeout", type=float, default=1.0)
+    ap.add_argument("--v", type=float, default=0.0, help="forward speed, m/s")
+    ap.add_argument("--w", type=float, default=0.0, help="turn rate, rad/s (CCW from above)")
+    ap.add_argument("--rate", type=float, default=50.0, help="command rate, Hz")
+    ap.add_argument("--duration", type=float, default=5.0, help="s of driving once ready")
+    ap.add_argument("--max-time", type=float, default=60.0, help="hard limit on the run, s")
+    ap.add_argument("--notify", default=None, help="STATUSTEXT sent when ready")
+    ap.add_argument("--record-mavlink", default=None, metavar="FILE")
+    args = ap.parse_args(argv)
+    try:
+        cfg = MavlinkTransportConfig(connection=args.connection, signing_key=args.signing_key,
+                                     link_timeout=args.link_timeout,
+                                     heartbeat_timeout=args.heartbeat_timeout,
+                                     ack_timeout=args.ack_timeout,
+                                     record_tlog=args.record_mavlink)
+    except ValueError as exc:
+        print(json.dumps({"event": "bad_config", "error": str(exc)}), flush=True)
+        return 2
+
+    def say(**kw):
+        print(json.dumps(kw), flush=True)
+
+    drv = MavlinkRoverDriver(cfg)
+    clock = time.monotonic
+    try:
+        drv.open()
+    except DriverError as exc:
+        say(event="fault", error=str(exc))
+        return 1
+    t_start = clock()
+    period = 1.0 / args.rate
+    ready_at = None
+    state = None
+    code = 0
+    try:
+        next_t = t_start
+        while True:
+            now = clock()
+            if now - t_start > args.max_time:
+                say(event="fault", error="max time exceeded")
+                code = 1
+                break
+            if ready_at is None:
+                drv.arm(now)
+            fb = drv.poll(now)
+            if drv.state != state:
+                state = drv.state
+                say(event="state", state=state, t=now - t_start)
+            if fb.error:
+                say(event="fault", error=fb.error, t=now - t_start)
+                code = 1
+                break
+            if fb.ready and ready_at is None:
+                ready_at = now
+                if args.notify:
+                    drv.notify(args.notify)
+            if ready_at is not None:
+                if now - ready_at >= args.duration:
+                    say(event="done", t=now - t_start, **{k: fb.extra[k] for k in ("rx", "ignored_foreign", "bad_data", "tx_setpoints")})
+                    break
+                drv.send_velocity(args.v, args.w, now)
+            next_t += period
+            time.sleep(max(0.0, next_t - clock()))
+    finally:
+        drv.stop()
+        drv.close()
+    return code
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,584 @@
+"""A MAVLink vehicle that behaves like ArduPilot Rover where tt1d depends on it.
+
+Two layers:
+
+* `RoverModel` — pure and clock-free (every method takes `now`, s): flight mode, armed
+  state, COMMAND_LONG handling with MAV_RESULT codes, GUIDED velocity / yaw-rate
+  targets and the GUIDED timeout (GUID_TIMEOUT, 3 s by default: when targets stop
+  arriving the rover stops), integrating the shared plant `hil_sim.plant.Unicycle`.
+* `MavlinkVehicle` — the endpoint: a pymavlink connection (MAVLink 2, optional
+  signing) that heartbeats as MAV_TYPE_GROUND_ROVER / MAV_AUTOPILOT_ARDUPILOTMEGA,
+  answers commands with COMMAND_ACK, streams ATTITUDE and LOCAL_POSITION_NED, can
+  record a .tlog and can publish simulated bearing frames. `main()` runs it as a
+  process (`python -m hil_sim.mavlink_vehicle --help`).
+
+Rover semantics copied (ArduPilot Rover GCS_Mavlink.cpp / mode_guided.cpp):
+* SET_POSITION_TARGET_LOCAL_NED is obeyed only in GUIDED and armed, and only when the
+  acceleration fields are ignored; with velocity and yaw rate given, speed =
+  |(vx, vy)| with the sign of vx, turn rate = yaw_rate (rad/s, positive clockwise
+  seen from above, NED). Other type masks (position, heading) are ignored here.
+* Arming is refused in modes that forbid it (configurable; INITIALISING by default)
+  and can be made to fail for tests (`refuse_arm`, like a failed pre-arm check).
+
+Frames: the plant is in the paper's frame (x, z, phi); the vehicle reports NED with
+north = z, east = x, yaw = -phi (drivers.mavlink_rover.pose_to_ned).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import select
+import signal
+import sys
+import time
+from typing import Callable
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from drivers.mavlink_rover import (
+    ROVER_MODE_NAMES,
+    ROVER_MODES,
+    MavlinkTransportConfig,
+    TlogWriter,
+    drain,
+    ensure_mavlink2,
+    mode_name,
+    pose_to_ned,
+)
+from hil_sim.plant import PlantConfig, Unicycle
+
+mavlink = ensure_mavlink2()
+from pymavlink import mavutil  # noqa: E402
+
+_ACC_IGNORE = (mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
+               | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
+               | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE)
+_POS_IGNORE = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE
+               | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+               | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE)
+_VEL_IGNORE = (mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE
+               | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE)
+_YAW_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+_YAW_RATE_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+_BODY_FRAMES = (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED)
+_LOCAL_FRAMES = (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED)
+
+
+class MavlinkVehicleConfig(BaseModel):
+    """The simulated ArduPilot Rover.
+
+    connection:          pymavlink connection string (the vehicle side; udpout to the
+                         controller's udpin port by default, like SITL's GCS output).
+    system_id, component_id: the vehicle's MAVLink ids.
+    signing_key:         MAVLink 2 signing secret, 64 hex digits; None: unsigned. With a key,
+                         unsigned or wrongly signed messages are dropped (not obeyed).
+    initial_mode:        custom mode at start (Rover INITIAL_MODE; 0 = MANUAL).
+    arm_forbidden_modes: modes in which arming is DENIED (default: INITIALISING).
+    refuse_modes:        modes whose DO_SET_MODE is DENIED (tests).
+    refuse_arm:          every arm request FAILS, like a failed pre-arm check (tests).
+    guided_timeout:      s without a new GUIDED target before the rover stops (GUID_TIMEOUT).
+    heartbeat_rate, attitude_rate, position_rate: stream rates, Hz (0: off).
+    physics_rate:        maximum plant step rate, Hz.
+    initial_pose:        (x m, z m, phi rad) in the paper's frame (target at the origin).
+    plant:               limits of the base (speed, turn rate, accelerations).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    connection: str = "udpout:127.0.0.1:14550"
+    system_id: int = Field(default=1, ge=1, le=255)
+    component_id: int = Field(default=1, ge=1, le=255)
+    signing_key: str | None = None
+    initial_mode: int = Field(default=ROVER_MODES["MANUAL"], ge=0, le=255)
+    arm_forbidden_modes: list[int] = Field(default_factory=lambda: [ROVER_MODES["INITIALISING"]])
+    refuse_modes: list[int] = Field(default_factory=list)
+    refuse_arm: bool = False
+    guided_timeout: float = Field(default=3.0, gt=0.0, le=600.0)
+    heartbeat_rate: float = Field(default=1.0, ge=0.0, le=50.0)
+    attitude_rate: float = Field(default=10.0, ge=0.0, le=400.0)
+    position_rate: float = Field(default=10.0, ge=0.0, le=400.0)
+    physics_rate: float = Field(default=200.0, gt=0.0, le=10_000.0)
+    initial_pose: tuple[float, float, float] = (0.0, -2.0, 0.0)
+    plant: PlantConfig = Field(default_factory=lambda: PlantConfig(
+        max_velocity=2.0, max_angular_velocity=math.radians(120.0)))
+
+    @field_validator("connection")
+    @classmethod
+    def _connection(cls, value: str) -> str:
+        return MavlinkTransportConfig(connection=value).connection
+
+    @field_validator("signing_key")
+    @classmethod
+    def _key(cls, value: str | None) -> str | None:
+        return MavlinkTransportConfig(signing_key=value).signing_key
+
+    @field_validator("initial_pose")
+    @classmethod
+    def _pose(cls, value):
+        if not all(math.isfinite(p) for p in value):
+            raise ValueError("initial_pose must be finite")
+        return value
+
+
+class RoverModel:
+    """ArduPilot-Rover-like state machine around a `Unicycle` (pure; times in s)."""
+
+    def __init__(self, config: MavlinkVehicleConfig | None = None, t0: float = 0.0):
+        self.config = config or MavlinkVehicleConfig()
+        self.plant = Unicycle(self.config.initial_pose, self.config.plant, t0=t0)
+        self.t = float(t0)
+        self.mode = int(self.config.initial_mode)
+        self.armed = False
+        self.speed = 0.0            # target forward speed, m/s
+        self.turn_rate = 0.0        # target yaw rate, rad/s, NED (clockwise from above)
+        self.last_target: float | None = None
+        self.targets_accepted = 0
+        self.targets_ignored = 0
+
+    # ------------------------------------------------------------------ commands
+    def command_long(self, command: int, params, now: float) -> int:
+        """Handle a COMMAND_LONG; returns the MAV_RESULT for its COMMAND_ACK."""
+        self.advance(now)
+        p = [float(x) if math.isfinite(float(x)) else 0.0 for x in params]
+        if command == mavlink.MAV_CMD_DO_SET_MODE:
+            if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return mavlink.MAV_RESULT_UNSUPPORTED
+            return self.set_mode(int(p[1]), now)
+        if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] == 1.0:
+                return self.arm(now)
+            if p[0] == 0.0:
+                return self.disarm(now)
+            return mavlink.MAV_RESULT_DENIED
+        return mavlink.MAV_RESULT_UNSUPPORTED
+
+    def set_mode(self, mode: int, now: float) -> int:
+        self.advance(now)
+        if mode not in ROVER_MODE_NAMES or mode == ROVER_MODES["INITIALISING"]:
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        if mode in self.config.refuse_modes:
+            return mavlink.MAV_RESULT_DENIED
+        if mode != self.mode:
+            self.mode = mode
+            self._clear_target()
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def arm(self, now: float) -> int:
+        self.advance(now)
+        if self.armed:
+            return mavlink.MAV_RESULT_ACCEPTED
+        if self.mode in self.config.arm_forbidden_modes:
+            return mavlink.MAV_RESULT_DENIED
+        if self.config.refuse_arm:
+            return mavlink.MAV_RESULT_FAILED
+        self.armed = True
+        self._clear_target()
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def disarm(self, now: float) -> int:
+        self.advance(now)
+        self.armed = False
+        self._clear_target()
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def set_position_target(self, frame: int, type_mask: int, vx: float, vy: float,
+                            yaw_rate: float, now: float) -> bool:
+        """SET_POSITION_TARGET_LOCAL_NED; True when it became the GUIDED target."""
+        self.advance(now)
+        usable = (self.mode == ROVER_MODES["GUIDED"] and self.armed
+                  and frame in _BODY_FRAMES + _LOCAL_FRAMES
+                  and type_mask & _ACC_IGNORE == _ACC_IGNORE
+                  and type_mask & _POS_IGNORE == _POS_IGNORE
+                  and not type_mask & _VEL_IGNORE
+                  and type_mask & _YAW_IGNORE
+                  and not type_mask & _YAW_RATE_IGNORE
+                  and all(math.isfinite(x) for x in (vx, vy, yaw_rate)))
+        if not usable:
+            self.targets_ignored += 1
+            return False
+        self.speed = math.hypot(vx, vy) * (-1.0 if vx < 0 else 1.0)
+        self.turn_rate = float(yaw_rate)
+        self.last_target = now
+        self.targets_accepted += 1
+        return True
+
+    def _clear_target(self) -> None:
+        self.speed = 0.0
+        self.turn_rate = 0.0
+        self.last_target = None
+
+    # ------------------------------------------------------------------ physics
+    def _target_until(self) -> float:
+        """Time until which the current target holds (-inf: none)."""
+        if (self.last_target is None or self.mode != ROVER_MODES["GUIDED"]
+                or not self.armed):
+            return -math.inf
+        return self.last_target + self.config.guided_timeout
+
+    def commanded(self, now: float) -> tuple[float, float]:
+        """(v m/s, w rad/s) in the paper's frame that the rover applies at time now."""
+        if now >= self._target_until():
+            return 0.0, 0.0
+        return self.speed, -self.turn_rate
+
+    def advance(self, now: float) -> None:
+        """Integrate the plant up to `now` (s) in steps of at most 1/physics_rate, split
+        exactly at the GUIDED timeout; time never goes backwards."""
+        if not math.isfinite(now) or now <= self.t:
+            return
+        max_dt = 1.0 / self.config.physics_rate
+        until = self._target_until()
+        while self.t < now:
+            end = min(now, self.t + max_dt)
+            active = self.t < until
+            if active and until < end:
+                end = until
+            v, w = (self.speed, -self.turn_rate) if active else (0.0, 0.0)
+            self.plant.step(v, w, end - self.t)
+            self.t = end
+
+    # ------------------------------------------------------------------ reports
+    @property
+    def guided_active(self) -> bool:
+        """A GUIDED target is being obeyed (not timed out) at the model time."""
+        return self.t < self._target_until()
+
+    def heartbeat_fields(self) -> tuple[int, int, int]:
+        """(base_mode, custom_mode, system_status) for HEARTBEAT."""
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        if self.mode == ROVER_MODES["GUIDED"]:
+            base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+        status = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
+        return base, self.mode, status
+
+    def attitude(self) -> tuple[float, float]:
+        """(yaw rad, yaw speed rad/s), NED."""
+        x, z, phi = self.plant.pose
+        return pose_to_ned(x, z, phi)[2], -self.plant.w
+
+    def local_position(self) -> tuple[float, float, float, float]:
+        """(north m, east m, v_north m/s, v_east m/s)."""
+        x, z, phi = self.plant.pose
+        north, east, yaw = pose_to_ned(x, z, phi)
+        v = self.plant.v
+        return north, east, v * math.cos(yaw), v * math.sin(yaw)
+
+    def status(self) -> dict:
+        x, z, phi = self.plant.pose
+        return {"t": self.t, "mode": mode_name(self.mode), "armed": self.armed,
+                "pose": [x, z, phi], "v": self.plant.v, "w": self.plant.w,
+                "guided_active": self.guided_active,
+                "targets_accepted": self.targets_accepted,
+                "targets_ignored": self.targets_ignored}
+
+
+class MavlinkVehicle:
+    """The MAVLink endpoint around a `RoverModel`.
+
+    clock():        monotonic time, s (model time and stream scheduling).
+    wall_clock():   s since the epoch (tlog stamps).
+    events(dict):   called for each notable event (acks, statustext, ignored messages).
+    sensor, bearing_out: a `hil_sim.sensor.BearingSensor` and an object with
+                    `send(frame, age)` (`drivers.bearing_udp.BearingUdpSender`): bearing
+                    frames of the true pose at `bearing_rate` Hz.
+    """
+
+    def __init__(self, config: MavlinkVehicleConfig | None = None, *,
+                 clock: Callable[[], float] = time.monotonic,
+                 wall_clock: Callable[[], float] = time.time,
+                 tlog_path: str | None = None,
+                 events: Callable[[dict], None] | None = None,
+                 sensor=None, bearing_out=None, bearing_rate: float = 50.0):
+        self.config = config or MavlinkVehicleConfig()
+        self.clock = clock
+        self.model = RoverModel(self.config, t0=clock())
+        self._wall = wall_clock
+        self._tlog_path = tlog_path
+        self._tlog: TlogWriter | None = None
+        self._events = events or (lambda e: None)
+        self.sensor = sensor
+        self.bearing_out = bearing_out
+        self.bearing_rate = float(bearing_rate)
+        self.conn = None
+        self._t_boot = self.model.t
+        self._next = {"heartbeat": -math.inf, "attitude": -math.inf, "position": -math.inf,
+                      "bearing": -math.inf}
+        self.setpoint_log: list[tuple[float, int, int]] | None = None
+        self.counters = {"bad_data": 0, "ignored_foreign": 0, "commands": 0,
+                         "setpoints": 0}
+
+    def open(self) -> None:
+        cfg = MavlinkTransportConfig(connection=self.config.connection,
+                                     source_system=self.config.system_id,
+                                     source_component=self.config.component_id,
+                                     signing_key=self.config.signing_key, signing_link_id=0)
+        ensure_mavlink2()
+        self.conn = mavutil.mavlink_connection(cfg.connection, source_system=cfg.source_system,
+                                               source_component=cfg.source_component)
+        self.conn.first_byte = False
+        self.conn.WIRE_PROTOCOL_VERSION = "2.0"
+        if cfg.signing_secret is not None:
+            self.conn.setup_signing(cfg.signing_secret, sign_outgoing=True,
+                                    allow_unsigned_callback=None, link_id=0)
+        if self._tlog_path:
+            self._tlog = TlogWriter(self._tlog_path, self._wall)
+        self.conn.mav.set_send_callback(
+            lambda m: self._tlog.write(m.get_msgbuf()) if self._tlog else None)
+
+    def close(self) -> None:
+        if self._tlog is not None:
+            self._tlog.close()
+            self._tlog = None
+        if self.conn is not None:
+            self.conn.close()
+            self.conn = None
+
+    # ------------------------------------------------------------------ one cycle
+    def spin_once(self, now: float | None = None) -> None:
+        """Handle every pending message, advance the model to `now` and send due streams."""
+        now = self.clock() if now is None else now
+        drain(self.conn, lambda m: self._handle(m, now))
+        self.model.advance(now)
+        self._send_streams(now)
+
+    def _boot_ms(self, now: float) -> int:
+        return int(max(0.0, now - self._t_boot) * 1000.0) & 0xFFFFFFFF
+
+    def _for_me(self, msg) -> bool:
+        return (msg.target_system in (0, self.config.system_id)
+                and msg.target_component in (0, self.config.component_id))
+
+    def _handle(self, msg, now: float) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self.counters["bad_data"] += 1
+            return
+        if self._tlog is not None:
+            self._tlog.write(msg.get_msgbuf())
+        if mtype == "COMMAND_LONG":
+            if not self._for_me(msg):
+                self.counters["ignored_foreign"] += 1
+                return
+            self.counters["commands"] += 1
+            result = self.model.command_long(
+                msg.command, (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5,
+                              msg.param6, msg.param7), now)
+            self.conn.mav.command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                           msg.get_srcComponent())
+            self._events({"event": "ack", "command": int(msg.command), "result": int(result),
+                          "mode": mode_name(self.model.mode), "armed": self.model.armed})
+        elif mtype == "SET_POSITION_TARGET_LOCAL_NED":
+            if not self._for_me(msg):
+                self.counters["ignored_foreign"] += 1
+                return
+            self.counters["setpoints"] += 1
+            if self.setpoint_log is not None:
+                # the time it is read, not the cycle's `now` (taken before the read)
+                self.setpoint_log.append((self.clock(), msg.get_seq(), msg.get_srcSystem()))
+            self.model.set_position_target(msg.coordinate_frame, msg.type_mask, msg.vx,
+                                           msg.vy, msg.yaw_rate, now)
+        elif mtype == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
+            self._events({"event": "statustext", "text": text, "severity": int(msg.severity),
+                          "src": [msg.get_srcSystem(), msg.get_srcComponent()]})
+
+    def _send_heartbeat(self, now: float) -> None:
+        base, custom, status = self.model.heartbeat_fields()
+        self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_GROUND_ROVER,
+                                     mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, base, custom, status)
+
+    def _due(self, name: str, rate: float, now: float) -> bool:
+        if rate <= 0.0 or now < self._next[name]:
+            return False
+        # keep the schedule (no drift) but never burst after a stall
+        self._next[name] = max(self._next[name] + 1.0 / rate, now - 0.5 / rate) \
+            if math.isfinite(self._next[name]) else now + 1.0 / rate
+        return True
+
+    def _send_streams(self, now: float) -> None:
+        c = self.config
+        if self._due("heartbeat", c.heartbeat_rate, now):
+            self._send_heartbeat(now)
+            if self._tlog is not None:
+                self._tlog.flush()
+        if self._due("attitude", c.attitude_rate, now):
+            yaw, yaw_rate = self.model.attitude()
+            self.conn.mav.attitude_send(self._boot_ms(now), 0.0, 0.0, yaw, 0.0, 0.0, yaw_rate)
+        if self._due("position", c.position_rate, now):
+            n, e, vn, ve = self.model.local_position()
+            self.conn.mav.local_position_ned_send(self._boot_ms(now), n, e, 0.0, vn, ve, 0.0)
+        if (self.bearing_out is not None and self.sensor is not None
+                and self._due("bearing", self.bearing_rate, now)):
+            frame = self.sensor.measure(self.model.plant.pose, stamp=now)
+            self.bearing_out.send(frame, age=max(0.0, self.clock() - now))
+
+    def next_deadline(self) -> float:
+        """Earliest time a stream is due (s)."""
+        return min(self._next.values())
+
+    def run(self, duration: float, status_rate: float = 0.0,
+            status: Callable[[dict], None] | None = None,
+            should_stop: Callable[[], bool] = lambda: False) -> None:
+        """Serve for `duration` s (bounded); wakes on every received packet."""
+        start = self.clock()
+        next_status = start
+        fd = getattr(self.conn, "fd", None)
+        max_wait = 1.0 / self.config.physics_rate
+        while not should_stop():
+            now = self.clock()
+            if now - start >= duration:
+                break
+            self.spin_once(now)
+            if status is not None and status_rate > 0 and now >= next_status:
+                next_status = now + 1.0 / status_rate
+                status(self.model.status())
+            wait = max(0.0, min(max_wait, self.next_deadline() - self.clock()))
+            if fd is not None:
+                try:
+                    select.select([fd], [], [], wait)
+                except (OSError, ValueError):
+                    time.sleep(wait)
+            else:
+                time.sleep(wait)
+
+
+# --------------------------------------------------------------------- process
+def simulated_scene(seed: int, noise_deg: float = 0.0):
+    """(sensor, target view) of the HIL scene: a `LandmarkWorld` at the paper's scale drawn
+    from `seed` and a `BearingSensor` (Gaussian noise `noise_deg`); the target view is the
+    noise-free frame at the origin, heading 0. The controller side calls this with the same
+    seed to get the taught target view."""
+    import numpy as np
+
+    from hil_sim.sensor import BearingSensor, SensorConfig
+    from hil_sim.world import PAPER_SCENE, LandmarkWorld
+
+    world_ss, noise_ss = np.random.SeedSequence(int(seed)).spawn(2)
+    world = LandmarkWorld.random(np.random.default_rng(world_ss), PAPER_SCENE)
+    target = BearingSensor(world).measure((0.0, 0.0, 0.0), stamp=0.0)
+    sensor = BearingSensor(world, SensorConfig(noise_deg=noise_deg),
+                           rng=np.random.default_rng(noise_ss))
+    return sensor, target
+
+
+class _LoggingSender:
+    """drivers.bearing_udp sender that also logs (send time, seq) of each frame (bench)."""
+
+    def __init__(self, sender, clock, log: list | None):
+        self.sender, self.clock, self.log = sender, clock, log
+
+    def send(self, frame, age: float = 0.0) -> bool:
+        ok = self.sender.send(frame, age)
+        if self.log is not None:
+            self.log.append((self.clock(), int(frame.seq)))
+        return ok
+
+    def close(self) -> None:
+        self.sender.close()
+
+
+def main(argv=None) -> int:
+    """Run the simulated ArduPilot Rover as a process. Prints JSON lines (events, and
+    status at --status-rate Hz) on stdout; exits after --duration s or on SIGTERM/SIGINT."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m hil_sim.mavlink_vehicle",
+                                 description=main.__doc__)
+    ap.add_argument("--connection", default=MavlinkVehicleConfig().connection)
+    ap.add_argument("--system-id", type=int, default=1)
+    ap.add_argument("--signing-key", default=None)
+    ap.add_argument("--initial-mode", default="MANUAL", help="Rover mode name or number")
+    ap.add_argument("--refuse-mode", action="append", default=[], metavar="MODE",
+                    help="DENY DO_SET_MODE to this mode (repeatable)")
+    ap.add_argument("--forbid-arm-in", action="append", default=None, metavar="MODE",
+                    help="DENY arming in this mode (repeatable; default INITIALISING)")
+    ap.add_argument("--refuse-arm", action="store_true", help="every arm request FAILS")
+    ap.add_argument("--guided-timeout", type=float, default=3.0, help="s (GUID_TIMEOUT)")
+    ap.add_argument("--heartbeat-rate", type=float, default=1.0)
+    ap.add_argument("--attitude-rate", type=float, default=10.0)
+    ap.add_argument("--position-rate", type=float, default=10.0)
+    ap.add_argument("--pose", type=float, nargs=3, default=(0.0, -2.0, 0.0),
+                    metavar=("X", "Z", "PHI_DEG"), help="initial pose, m m deg")
+    ap.add_argument("--record-mavlink", default=None, metavar="FILE", help=".tlog to write")
+    ap.add_argument("--status-rate", type=float, default=0.0, help="status lines, Hz")
+    ap.add_argument("--setpoint-log", default=None, metavar="FILE",
+                    help="at exit, write 'setpoint RX_TIME SEQ SRC' per SET_POSITION_TARGET and "
+                         "'bearing TX_TIME SEQ' per bearing frame (monotonic s; bench)")
+    ap.add_argument("--bearings-out", default=None, metavar="HOST:PORT")
+    ap.add_argument("--bearing-rate", type=float, default=50.0)
+    ap.add_argument("--bearing-noise-deg", type=float, default=0.0)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--duration", type=float, default=600.0, help="s before exiting")
+    args = ap.parse_args(argv)
+
+    def say(d: dict) -> None:
+        print(json.dumps(d), flush=True)
+
+    def mode_arg(text: str) -> int:
+        t = str(text).upper()
+        if t in ROVER_MODES:
+            return ROVER_MODES[t]
+        return int(t)
+
+    try:
+        forbid = ([mode_arg(m) for m in args.forbid_arm_in] if args.forbid_arm_in is not None
+                  else [ROVER_MODES["INITIALISING"]])
+        cfg = MavlinkVehicleConfig(
+            connection=args.connection, system_id=args.system_id, signing_key=args.signing_key,
+            initial_mode=mode_arg(args.initial_mode),
+            refuse_modes=[mode_arg(m) for m in args.refuse_mode], arm_forbidden_modes=forbid,
+            refuse_arm=args.refuse_arm, guided_timeout=args.guided_timeout,
+            heartbeat_rate=args.heartbeat_rate, attitude_rate=args.attitude_rate,
+            position_rate=args.position_rate,
+            initial_pose=(args.pose[0], args.pose[1], math.radians(args.pose[2])))
+    except ValueError as exc:
+        say({"event": "bad_config", "error": str(exc)})
+        return 2
+
+    sensor = sender = None
+    bearing_log = [] if args.setpoint_log else None
+    if args.bearings_out:
+        from drivers.bearing_udp import BearingUdpSender
+
+        host, port = args.bearings_out.rsplit(":", 1)
+        sensor, _ = simulated_scene(args.seed, args.bearing_noise_deg)
+        sender = _LoggingSender(BearingUdpSender(host, int(port)), time.monotonic, bearing_log)
+    vehicle = MavlinkVehicle(cfg, tlog_path=args.record_mavlink, events=say, sensor=sensor,
+                             bearing_out=sender, bearing_rate=args.bearing_rate)
+    if args.setpoint_log:
+        vehicle.setpoint_log = []
+    stop = {"flag": False}
+
+    def on_signal(signum, frame):
+        stop["flag"] = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        vehicle.open()
+    except Exception as exc:  # noqa: BLE001
+        say({"event": "fault", "error": f"cannot open {cfg.connection}: {exc}"})
+        return 1
+    say({"event": "started", "connection": cfg.connection})
+    try:
+        vehicle.run(args.duration, status_rate=args.status_rate, status=say,
+                    should_stop=lambda: stop["flag"])
+    finally:
+        say({"event": "exit", **vehicle.model.status(), **vehicle.counters})
+        if args.setpoint_log and vehicle.setpoint_log is not None:
+            with open(args.setpoint_log, "w") as fh:
+                for t, seq, src in vehicle.setpoint_log:
+                    fh.write(f"setpoint {t:.9f} {seq} {src}\n")
+                for t, seq in bearing_log or []:
+                    fh.write(f"bearing {t:.9f} {seq}\n")
+        vehicle.close()
+        if sender is not None and hasattr(sender, "close"):
+            sender.close()
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
