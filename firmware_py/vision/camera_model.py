@@ -1,0 +1,216 @@
+"""Central camera model: image pixel -> bearing (rad), in the project's convention.
+
+Two image kinds (`CameraConfig.mode`):
+
+* ``omni``: an omnidirectional image (catadioptric, or a fisheye looking up or down).
+  A feature's bearing is its azimuth about the calibrated centre (u0, v0)::
+
+      alpha = atan2(v - v0, u - u0)                # image angle, clockwise as displayed
+      theta = s * (alpha - forward_angle),  s = +1 if clockwise else -1
+
+  ``forward_angle`` is the image angle (rad, clockwise from the +u axis, as displayed)
+  at which the robot's forward axis appears; ``clockwise`` says whether the bearing
+  grows clockwise in the displayed image. Only the ring ``r_min <= r <= r_max`` (px)
+  is used (masks the robot's body and the sky / the lens border).
+* ``panorama``: an equirectangular or cylindrical panorama whose columns map linearly
+  to azimuth: ``theta = s * (u - forward_column) * fov / width``; only rows
+  ``row_min <= v <= row_max`` are used. The projection (rows) does not change bearings.
+
+Bearings follow NOTES §1: theta = atan2(x_c, z_c), from the forward axis toward body +x
+(clockwise seen from above), wrapped into (-pi, pi].
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+def wrap_angle(a) -> np.ndarray:
+    """Wrap angles (rad) into (-pi, pi]."""
+    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
+
+
+class CameraConfig(BaseModel):
+    """Calibration of the central camera (YAML section ``camera``).
+
+    width, height:   image size, px (frames of another size are rejected).
+    mode:            ``omni`` (azimuth about a centre) or ``panorama`` (columns -> azimuth).
+    u0, v0:          omni: image centre, px (default: the middle of the image).
+    forward_angle:   omni: image angle of the robot's forward axis, rad, clockwise from +u
+                     as displayed (default -pi/2: forward is up in the image).
+    clockwise:       bearings grow clockwise in the displayed image (omni), or to the right
+                     (panorama). True for an image "seen from above".
+    r_min, r_max:    omni: usable ring of radii about (u0, v0), px (r_max default: the
+                     largest circle inside the image).
+    projection:      panorama: ``equirectangular`` or ``cylindrical`` (rows only).
+    fov:             panorama: horizontal field of view of the whole width, rad.
+    forward_column:  panorama: column of the forward axis, px (default: width / 2).
+    row_min, row_max: panorama: usable rows, px.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    width: int = Field(640, ge=16, le=16384)
+    height: int = Field(480, ge=16, le=16384)
+    mode: Literal["omni", "panorama"] = "omni"
+    u0: float | None = None
+    v0: float | None = None
+    forward_angle: float = Field(-math.pi / 2, ge=-2 * math.pi, le=2 * math.pi)
+    clockwise: bool = True
+    r_min: float = Field(50.0, ge=0.0)
+    r_max: float | None = Field(None, gt=0.0)
+    projection: Literal["equirectangular", "cylindrical"] = "equirectangular"
+    fov: float = Field(2 * math.pi, gt=0.0, le=2 * math.pi)
+    forward_column: float | None = None
+    row_min: float = Field(0.0, ge=0.0)
+    row_max: float | None = None
+
+    @model_validator(mode="after")
+    def _check(self) -> "CameraConfig":
+        if self.mode == "omni":
+            u0, v0 = self.centre
+            if not (0.0 <= u0 < self.width and 0.0 <= v0 < self.height):
+                raise ValueError(f"camera centre ({u0}, {v0}) px lies outside the "
+                                 f"{self.width}x{self.height} image")
+            if self.ring[1] <= self.r_min:
+                raise ValueError(f"camera ring is empty: r_min={self.r_min} px >= "
+                                 f"r_max={self.ring[1]} px")
+        else:
+            lo, hi = self.rows
+            if hi <= lo:
+                raise ValueError(f"panorama row band is empty: {lo}..{hi} px")
+        return self
+
+    @property
+    def centre(self) -> tuple[float, float]:
+        """(u0, v0), px."""
+        u0 = (self.width - 1) / 2.0 if self.u0 is None else float(self.u0)
+        v0 = (self.height - 1) / 2.0 if self.v0 is None else float(self.v0)
+        return u0, v0
+
+    @property
+    def ring(self) -> tuple[float, float]:
+        """(r_min, r_max), px."""
+        if self.r_max is not None:
+            return float(self.r_min), float(self.r_max)
+        u0, v0 = self.centre
+        r = min(u0, v0, self.width - 1 - u0, self.height - 1 - v0)
+        return float(self.r_min), float(r)
+
+    @property
+    def rows(self) -> tuple[float, float]:
+        """(row_min, row_max), px, of a panorama."""
+        hi = self.height - 1.0 if self.row_max is None else float(self.row_max)
+        return float(self.row_min), hi
+
+
+class CameraModel:
+    """Pixel <-> bearing mapping of a `CameraConfig` (pure, vectorised)."""
+
+    def __init__(self, config: CameraConfig | None = None):
+        self.config = config or CameraConfig()
+        self._mask: np.ndarray | None = None
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height), px."""
+        return self.config.width, self.config.height
+
+    @property
+    def _sign(self) -> float:
+        return 1.0 if self.config.clockwise else -1.0
+
+    def bearings(self, uv) -> np.ndarray:
+        """Bearings (rad, in (-pi, pi]) of pixel coordinates uv (n, 2) = (u, v)."""
+        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+        c = self.config
+        if c.mode == "omni":
+            u0, v0 = c.centre
+            alpha = np.arctan2(uv[:, 1] - v0, uv[:, 0] - u0)
+            return wrap_angle(self._sign * (alpha - c.forward_angle))
+        return wrap_angle(self._sign * (uv[:, 0] - self._forward_column) * c.fov / c.width)
+
+    @property
+    def _forward_column(self) -> float:
+        c = self.config
+        return c.width / 2.0 if c.forward_column is None else float(c.forward_column)
+
+    def image_angle(self, theta) -> np.ndarray:
+        """Omni: image angle alpha (rad) of bearing theta (inverse of `bearings`)."""
+        return self._sign * np.asarray(theta, dtype=float) + self.config.forward_angle
+
+    def pixel(self, theta, radius) -> np.ndarray:
+        """Omni: pixel (n, 2) at bearing theta (rad) and radius (px) about the centre."""
+        u0, v0 = self.config.centre
+        alpha = self.image_angle(theta)
+        radius = np.asarray(radius, dtype=float)
+        return np.stack(np.broadcast_arrays(u0 + radius * np.cos(alpha),
+                                            v0 + radius * np.sin(alpha)), axis=-1)
+
+    def column(self, theta) -> np.ndarray:
+        """Panorama: column (px, float) of bearing theta (rad); columns wrap modulo a full
+        turn when fov = 2 pi."""
+        c = self.config
+        col = self._forward_column + self._sign * wrap_angle(theta) * c.width / c.fov
+        if math.isclose(c.fov, 2 * math.pi):
+            col = np.mod(col, c.width)
+        return col
+
+    def usable(self, uv) -> np.ndarray:
+        """Boolean mask: pixels (n, 2) inside the usable ring (omni) or row band (panorama)."""
+        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+        c = self.config
+        inside = ((uv[:, 0] >= 0) & (uv[:, 0] <= c.width - 1)
+                  & (uv[:, 1] >= 0) & (uv[:, 1] <= c.height - 1))
+        if c.mode == "omni":
+            u0, v0 = c.centre
+            r = np.hypot(uv[:, 0] - u0, uv[:, 1] - v0)
+            lo, hi = c.ring
+            return inside & (r >= lo) & (r <= hi)
+        lo, hi = c.rows
+        return inside & (uv[:, 1] >= lo) & (uv[:, 1] <= hi)
+
+    def mask(self) -> np.ndarray:
+        """uint8 detection mask (255 usable, 0 not), shape (height, width); cached."""
+        if self._mask is None:
+            w, h = self.size
+            vv, uu = np.mgrid[0:h, 0:w]
+            m = self.usable(np.stack([uu.ravel(), vv.ravel()], axis=1)).reshape(h, w)
+            self._mask = (m * 255).astype(np.uint8)
+            self._mask.setflags(write=False)
+        return self._mask
+
+    def calibration(self) -> dict:
+        """The calibration as a plain dict (all fields resolved), for files and records."""
+        d = self.config.model_dump()
+        d["u0"], d["v0"] = self.config.centre
+        d["r_min"], d["r_max"] = self.config.ring
+        d["row_min"], d["row_max"] = self.config.rows
+        d["forward_column"] = self._forward_column
+        return d
+
+    def fingerprint(self) -> str:
+        """Short hash of the resolved calibration; equal calibrations have equal prints."""
+        canon = {k: (round(v, 6) if isinstance(v, float) else v)
+                 for k, v in sorted(self.calibration().items())}
+        return hashlib.sha256(json.dumps(canon, sort_keys=True).encode()).hexdigest()[:16]
+
+    def same_calibration(self, other: dict, tol: float = 1e-6) -> list[str]:
+        """Names of the calibration fields that differ from `other` (empty: same)."""
+        mine = self.calibration()
+        diff = []
+        for k in sorted(set(mine) | set(other)):
+            a, b = mine.get(k), other.get(k)
+            if isinstance(a, (int, float)) and isinstance(b, (int, float)) \
+                    and not isinstance(a, bool) and not isinstance(b, bool):
+                if not math.isclose(float(a), float(b), rel_tol=0.0, abs_tol=tol):
+                    diff.append(k)
+            elif a != b:
+                diff.append(k)
+        return diff
