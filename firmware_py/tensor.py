@@ -318,17 +318,14 @@ def _refine(design: _Design, B: np.ndarray, dist: np.ndarray, thr_max: float,
        cost wins. A plain refit on a contaminated inlier set is dragged far along the
        weakly determined direction by one outlier; a half without it is not.
     3. Sampson-weighted refits (weights capped at 10x the median so no triplet gets
-       extreme leverage, Tukey biweights on the errors), each accepted only if it
-       lowers the MSAC cost.
+       extreme leverage), the threshold re-estimated from each refit, the fitted
+       triplets judged by their leave-one-out error r / (1 - h); until the inlier set
+       and the solution stop changing or `refine_iterations` is reached.
     Returns (x in the basis B, inlier mask, final threshold, rad)."""
     AB = design.A @ B
     d = B.shape[1]
     n = dist.size
     floor = math.radians(cfg.min_threshold_deg)
-
-    def distances(x: np.ndarray) -> np.ndarray:
-        t = B @ x
-        return (design.A @ t) / design.gradient_norm(t)
 
     if not robust:
         x, _ = _solve_weighted(AB, None)
@@ -355,20 +352,24 @@ def _refine(design: _Design, B: np.ndarray, dist: np.ndarray, thr_max: float,
     D = design.sampson(T)
     costs = _msac_cost(D, thr)
     k = int(np.argmin(costs))
-    x, best_cost, dist = X[k], float(costs[k]), D[:, k]
+    x, dist = X[k], D[:, k]
 
-    x_it, dist_it, prev = x, dist, None
+    prev = None
+    g = design.gradient_norm(B @ x)
     inliers = np.abs(dist) < thr
     for _ in range(cfg.refine_iterations):
-        if np.count_nonzero(inliers) < d - 1:
-            break
-        g = design.gradient_norm(B @ x_it)
-        weights = 1.0 / np.maximum(g, 0.1 * float(np.median(g[inliers])))
-        M = AB[inliers] * weights[inliers, None]
-        x_it, _ = _solve_weighted(M, None)
-        dist_it = distances(x_it)
-        x, dist = x_it, dist_it
         fitted = np.count_nonzero(inliers)
+        if fitted < d - 1:
+            break
+        gi = g[inliers]
+        M = AB[inliers] / np.maximum(gi, 0.1 * float(np.partition(gi, gi.size // 2)[gi.size // 2]))[:, None]
+        # One eigen-decomposition of the 6 x 6 normal matrix gives both the weighted
+        # least-squares solution (smallest eigenvector) and the leverages below.
+        lam, vec = np.linalg.eigh(M.T @ M)
+        x = vec[:, 0]
+        t = B @ x
+        g = design.gradient_norm(t)
+        dist = (design.A @ t) / g
         dof = math.sqrt(fitted / max(fitted - d + 1, 1))  # residuals of a fit underestimate sigma
         thr = float(np.clip(cfg.rethreshold_sigmas * dof * _robust_sigma(dist[inliers]),
                             floor, thr_max))
@@ -376,18 +377,15 @@ def _refine(design: _Design, B: np.ndarray, dist: np.ndarray, thr_max: float,
         # (the leverage of row m_i), removing the row changes its error to r_i / (1 - h_i)
         # (Sherman-Morrison, as for ordinary least squares). An outlier that pulled the fit
         # onto itself has a small r_i but h_i close to 1.
-        S = M.T @ M
-        lam, vec = np.linalg.eigh(S)
-        gap = lam[1:] - lam[0]
-        P = (vec[:, 1:] / np.maximum(gap, 1e-300)) @ vec[:, 1:].T
-        h = np.einsum("ni,ij,nj->n", M, P, M)
-        deleted = dist_it.copy()
+        Mv = M @ vec[:, 1:]
+        h = (Mv * Mv / np.maximum(lam[1:] - lam[0], 1e-300)).sum(axis=1)
+        deleted = dist.copy()
         deleted[inliers] /= np.maximum(1.0 - h, 1e-3)
         new = np.abs(deleted) < thr
-        converged = prev is not None and abs(float(np.dot(prev, x_it))) > 1.0 - 1e-12
+        converged = prev is not None and abs(float(np.dot(prev, x))) > 1.0 - 1e-9
         if converged and np.array_equal(new, inliers):
             break
-        inliers, prev = new, x_it
+        inliers, prev = new, x
 
     thr = float(np.clip(cfg.rethreshold_sigmas * _robust_sigma(dist[np.abs(dist) < thr]),
                         floor, thr_max))
