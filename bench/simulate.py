@@ -1,0 +1,128 @@
+"""Benchmark of the offline simulator, and the acceptance sweeps of issue 3.
+
+    python bench/simulate.py [--json]               # speed: simulated s per wall s
+    python bench/simulate.py --acceptance [--json]  # + the four acceptance sweeps (minutes)
+    python bench/simulate.py --acceptance --seeds 10 --noise 0.2 0.5
+
+Speed: a `paper` run in metric mode at 100 Hz (goal: a 160 s run in under 1 s wall) and an
+`aligned` run in bearings mode (100 landmarks, 0.2 deg, 20 % outliers, 20 Hz).
+Acceptance (issue 3): paper/metric 4 poses x phi1 {known, zero} (<= 2 cm, 0.5 deg);
+aligned/metric the 4 poses + 20 spread poses (<= 0.5 cm, 0.1 deg); aligned/bearings the 4
+poses x N seeds at each noise level (every run <= 10 cm and 1 deg, median <= 5 cm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import numpy as np  # noqa: E402
+
+from firmware_py.control import ControllerConfig  # noqa: E402
+from firmware_py.simulation import (PAPER_POSES, SimulationConfig, run,  # noqa: E402
+                                    spread_poses)
+
+
+def rad(p):
+    return (p[0], p[1], math.radians(p[2]))
+
+
+def speed(mode: str, repeats: int = 3) -> dict:
+    if mode == "metric":
+        ctrl = ControllerConfig(strategy="paper", phi1_mode="known")
+        sim = SimulationConfig(tensor="metric", rate_hz=100.0, duration_s=160.0)
+    else:
+        ctrl = ControllerConfig()
+        sim = SimulationConfig(tensor="bearings", rate_hz=20.0, duration_s=160.0)
+    best = math.inf
+    r = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        r = run(rad(PAPER_POSES[1]), ctrl, sim, seed=0, record=False)
+        best = min(best, time.perf_counter() - t0)
+    ratio = r.duration_s / best
+    return {"mode": mode, "rate_hz": sim.rate_hz, "simulated_s": r.duration_s,
+            "wall_s": best, "sim_s_per_wall_s": ratio,
+            "wall_s_for_160s": 160.0 / ratio, "cycles_per_s": r.duration_s * sim.rate_hz / best}
+
+
+def _row(r) -> dict:
+    return {"initial": [r.initial[0], r.initial[1], math.degrees(r.initial[2])],
+            "x_cm": 100 * r.final[0], "z_cm": 100 * r.final[1],
+            "phi_deg": math.degrees(math.atan2(math.sin(r.final[2]), math.cos(r.final[2]))),
+            "err_cm": 100 * r.position_error_m, "done": r.done, "seed": r.seed,
+            "duration_s": r.duration_s, "switch_time": r.switch_time}
+
+
+def _summary(rows, cm, deg, median_cm=None) -> dict:
+    e = np.array([r["err_cm"] for r in rows])
+    a = np.array([abs(r["phi_deg"]) for r in rows])
+    worst_xz = max(max(abs(r["x_cm"]), abs(r["z_cm"])) for r in rows)
+    ok = bool(all(r["done"] for r in rows) and worst_xz <= cm and a.max() <= deg
+              and (median_cm is None or np.median(e) <= median_cm))
+    return {"runs": len(rows), "worst_xz_cm": worst_xz, "worst_phi_deg": float(a.max()),
+            "err_cm_min": float(e.min()), "err_cm_median": float(np.median(e)),
+            "err_cm_p90": float(np.percentile(e, 90)), "err_cm_max": float(e.max()),
+            "phi_deg_median": float(np.median(a)), "all_done": all(r["done"] for r in rows),
+            "pass": ok, "rows": rows}
+
+
+def acceptance(seeds: int, noises: list[float]) -> dict:
+    out = {}
+    rows = []
+    for mode in ("known", "zero"):
+        ctrl = ControllerConfig(strategy="paper", phi1_mode=mode)
+        for p in PAPER_POSES:
+            rows.append(_row(run(rad(p), ctrl, SimulationConfig(tensor="metric"),
+                                 record=False)) | {"phi1": mode})
+    out["paper_metric"] = _summary(rows, 2.0, 0.5)
+    ctrl = ControllerConfig()
+    rows = [_row(run(rad(p), ctrl, SimulationConfig(tensor="metric"), record=False))
+            for p in list(PAPER_POSES) + spread_poses(20)]
+    out["aligned_metric"] = _summary(rows, 0.5, 0.1)
+    for noise in noises:
+        sim = SimulationConfig(tensor="bearings", rate_hz=20.0)
+        sim = sim.model_copy(update={"sensor": sim.sensor.model_copy(
+            update={"noise_deg": noise, "outlier_ratio": 0.2})})
+        rows = [_row(run(rad(p), ctrl, sim, seed=s, record=False))
+                for p in PAPER_POSES for s in range(seeds)]
+        out[f"aligned_bearings_{noise:g}deg"] = _summary(rows, 10.0, 1.0, 5.0)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--acceptance", action="store_true", help="also run the acceptance sweeps")
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--noise", type=float, nargs="+", default=[0.2, 0.5])
+    ap.add_argument("--repeats", type=int, default=3)
+    a = ap.parse_args(argv)
+    result = {"speed": [speed("metric", a.repeats), speed("bearings", 1)]}
+    if a.acceptance:
+        result["acceptance"] = acceptance(a.seeds, a.noise)
+    if a.json:
+        print(json.dumps(result))
+        return 0
+    print(f"{'mode':<10}{'rate Hz':>8}{'sim s':>8}{'wall s':>8}{'sim s/wall s':>14}"
+          f"{'wall s per 160 s':>18}")
+    for s in result["speed"]:
+        print(f"{s['mode']:<10}{s['rate_hz']:8.0f}{s['simulated_s']:8.1f}{s['wall_s']:8.3f}"
+              f"{s['sim_s_per_wall_s']:14.1f}{s['wall_s_for_160s']:18.3f}")
+    for name, s in result.get("acceptance", {}).items():
+        print(f"\n{name}: {s['runs']} runs, pass={s['pass']}, all done={s['all_done']}")
+        print(f"  worst |x|,|z| {s['worst_xz_cm']:.4f} cm, worst |phi| {s['worst_phi_deg']:.4f} deg;"
+              f" |p| cm min {s['err_cm_min']:.3f} median {s['err_cm_median']:.3f}"
+              f" p90 {s['err_cm_p90']:.3f} max {s['err_cm_max']:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,93 @@
+"""A bearing sensor: an omnidirectional camera that sees the landmarks of a
+`LandmarkWorld` and reports their bearings (NOTES §1: theta = atan2(x_c, z_c), rad)
+as a `drivers.base.BearingFrame` whose ids are the landmark ids.
+
+Imperfections, each drawn from the seeded `Generator` given at construction:
+* noise:     zero-mean Gaussian, `noise_deg` standard deviation, on every bearing;
+* outliers:  wrong matches: each reported feature, with probability `outlier_ratio`,
+             gets the bearing of nothing in particular (uniform in (-pi, pi]) under
+             its id;
+* dropouts:  each visible feature, with probability `dropout_ratio`, is missing;
+* range:     landmarks farther than `max_range` (m) or nearer than `min_range` are unseen.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from drivers.base import BearingFrame
+from firmware_py.tensor import bearings_of_points
+from hil_sim.world import LandmarkWorld
+
+
+class SensorConfig(BaseModel):
+    """Bearing-sensor imperfections.
+
+    noise_deg:      standard deviation of the Gaussian bearing noise, degrees.
+    outlier_ratio:  probability that a reported feature is a wrong match, [0, 1).
+    dropout_ratio:  probability that a visible feature is missing from a frame, [0, 1).
+    max_range:      landmarks beyond this distance are not seen, m (None: unlimited).
+    min_range:      landmarks nearer than this are not seen, m.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    noise_deg: float = Field(default=0.0, ge=0.0, le=180.0)
+    outlier_ratio: float = Field(default=0.0, ge=0.0, lt=1.0)
+    dropout_ratio: float = Field(default=0.0, ge=0.0, lt=1.0)
+    max_range: float | None = Field(default=None, gt=0.0)
+    min_range: float = Field(default=0.0, ge=0.0)
+
+
+class BearingSensor:
+    """Measures the world from a pose; `measure(pose, stamp)` -> `BearingFrame`."""
+
+    def __init__(self, world: LandmarkWorld, config: SensorConfig | None = None,
+                 rng: np.random.Generator | None = None):
+        if not isinstance(world, LandmarkWorld):
+            raise TypeError("world must be a LandmarkWorld")
+        self.world = world
+        self.config = config or SensorConfig()
+        cfg = self.config
+        if (cfg.noise_deg > 0 or cfg.outlier_ratio > 0 or cfg.dropout_ratio > 0) and rng is None:
+            raise ValueError("a noisy sensor needs a seeded numpy Generator (rng)")
+        if rng is not None and not isinstance(rng, np.random.Generator):
+            raise TypeError("rng must be a numpy.random.Generator")
+        self.rng = rng
+        self._seq = 0
+
+    def visible(self, pose) -> np.ndarray:
+        """Boolean mask of the landmarks within range of pose (x, z, phi)."""
+        d = np.hypot(self.world.points[:, 0] - float(pose[0]),
+                     self.world.points[:, 1] - float(pose[1]))
+        keep = d >= self.config.min_range
+        if self.config.max_range is not None:
+            keep &= d <= self.config.max_range
+        return keep & (d > 0.0)
+
+    def measure(self, pose, stamp: float = 0.0, *, outliers: bool = True) -> BearingFrame:
+        """One frame from pose (x m, z m, phi rad) at time `stamp` (s).
+
+        outliers=False skips the wrong matches (noise and dropouts still apply), e.g. for
+        reference views that the user checks by hand. Raises ValueError on a bad pose.
+        """
+        try:
+            p = np.asarray(pose, dtype=float).reshape(3)
+        except (TypeError, ValueError):
+            raise ValueError(f"pose must be three numbers (x, z, phi), got {pose!r}") from None
+        if not np.all(np.isfinite(p)):
+            raise ValueError(f"pose must be finite, got {pose!r}")
+        cfg = self.config
+        keep = self.visible(p)
+        if cfg.dropout_ratio > 0.0:
+            keep &= self.rng.random(keep.size) >= cfg.dropout_ratio
+        ids = self.world.ids[keep]
+        theta = bearings_of_points(p, self.world.points[keep])
+        if cfg.noise_deg > 0.0:
+            theta = theta + np.deg2rad(cfg.noise_deg) * self.rng.standard_normal(theta.size)
+        if outliers and cfg.outlier_ratio > 0.0:
+            wrong = self.rng.random(theta.size) < cfg.outlier_ratio
+            theta = np.where(wrong, self.rng.uniform(-np.pi, np.pi, theta.size), theta)
+        self._seq += 1
+        return BearingFrame.create(ids, theta, stamp=float(stamp), seq=self._seq)
