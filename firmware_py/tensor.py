@@ -100,10 +100,13 @@ class TensorEstimate:
     residuals_rad: angular transfer residual of every triplet in view 1, rad, in (-pi/2, pi/2].
     trustworthy:   False when the bearings do not determine the tensor (start degeneracy,
                    short baseline, too few inliers): the controller must not act on it.
-    degeneracy:    in [0, 1], how well the start family (tensors antisymmetric in (i, j), all
-                   of which fit when C2 = C1) explains the inliers compared with the estimate
-                   (ratio of robust Sampson error scales): about 1 at the start degeneracy,
-                   about noise / parallax otherwise (`start_degeneracy`).
+    degeneracy:    in [0, 1], start degeneracy: how well a pure rotation between the initial
+                   and the current view (coincident centres, where a 2-D family of tensors
+                   fits) explains the data compared with the estimate: about 1 with no
+                   baseline yet, 0 once the centres are clearly apart (`view_coincidence`).
+    end_degeneracy: the same between the target and the current view: grows to about 1 in
+                   the last decimetres. Reported, not used for `trustworthy`: there the
+                   free direction leaves the controller's outputs y and T122/T112 alone.
     theta1..3:     the input bearings (rad, wrapped), kept for the sign (cheirality) test.
     sign_known:    True when the sign of `tensor` is physically right (metric tensors).
     """
@@ -120,6 +123,7 @@ class TensorEstimate:
     iterations: int = 0
     threshold_rad: float = float("nan")
     sign_known: bool = False
+    end_degeneracy: float = 0.0
     info: dict = field(default_factory=dict)
 
     @property
@@ -393,26 +397,40 @@ def _refine(design: _Design, B: np.ndarray, dist: np.ndarray, thr_max: float,
     return x, inliers, thr
 
 
-#: Basis (8, 2) of the tensors antisymmetric in (i, j): T_12k = a_k = -T_21k. Every such
-#: tensor satisfies the constraint when the current view equals the initial one (C2 = C1).
-START_FAMILY = np.zeros((8, 2))
-START_FAMILY[[IDX["121"], IDX["122"]], [0, 1]] = 1.0 / math.sqrt(2.0)
-START_FAMILY[[IDX["211"], IDX["212"]], [0, 1]] = -1.0 / math.sqrt(2.0)
+def _wrap(a):
+    """Angles wrapped into (-pi, pi]."""
+    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
 
 
-def start_degeneracy(design: "_Design", inliers: np.ndarray, sigma_full: float) -> float:
-    """How well the start family (C2 = C1) explains the inliers, in [0, 1]:
-    sigma_full / sigma_family of the robust Sampson scales. About 1 when the current view
-    is indistinguishable from the initial one, about noise / parallax otherwise."""
-    A = design.A[inliers]
-    x, _ = _solve_weighted(A @ START_FAMILY, None)
-    t = START_FAMILY @ x
-    g = design.gradient_norm(t)[inliers]
-    fam = (A @ t) / np.maximum(g, 1e-12)
-    sigma_fam = _robust_sigma(fam)
-    if sigma_fam <= 0.0:
+def view_coincidence(theta_a: np.ndarray, theta_b: np.ndarray, support_of: int,
+                     sigma_full: float, thr: float, candidates: int = 64) -> float:
+    """How well a pure rotation (same centre: theta_b = theta_a - phi) explains two views,
+    in [0, 1]. When two camera centres coincide, the bearings do not determine the
+    tensor: at the start (C2 = C1, any heading) every tensor of a 2-D family fits, and at
+    the target (C2 = C3) the estimate is free along the family b_i R(phi2)_jk.
+
+    A one-parameter RANSAC over the bearing differences finds the best rotation; if it
+    explains fewer than 80 % as many triplets (`support_of`) as the tensor did at the same
+    threshold, the centres are apart and the figure is 0. Otherwise it is the ratio of the
+    robust error scales sigma_tensor / sigma_rotation (per bearing): about 1 when the
+    rotation explains the data as well as the tensor, about noise / parallax otherwise."""
+    d = _wrap(np.asarray(theta_b, dtype=float) - np.asarray(theta_a, dtype=float))
+    if d.size == 0:
         return 1.0
-    return float(min(1.0, sigma_full / sigma_fam))
+    tol = thr * math.sqrt(2.0)  # a difference of two bearings has sqrt(2) x the noise
+    step = max(1, d.size // candidates)
+    cand = d[::step][:candidates]
+    counts = (np.abs(_wrap(d[None, :] - cand[:, None])) < tol).sum(axis=1)
+    k = int(np.argmax(counts))
+    inl = np.abs(_wrap(d - cand[k])) < tol
+    if inl.sum() < 0.8 * support_of:
+        return 0.0
+    off = _wrap(d[inl] - cand[k])
+    phi = cand[k] + math.atan2(float(np.sin(off).mean()), float(np.cos(off).mean()))
+    sigma_rot = _robust_sigma(_wrap(d[inl] - phi)) / math.sqrt(2.0)
+    if sigma_rot <= 0.0:
+        return 1.0
+    return float(min(1.0, sigma_full / sigma_rot))
 
 
 def _validated(theta1, theta2, theta3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -480,14 +498,19 @@ def estimate_tensor(theta1, theta2, theta3, *, method: str | None = None,
     t = t if t[np.argmax(np.abs(t))] > 0 else -t  # deterministic sign; physical sign: tensor_pose
     dist = (design.A @ t) / design.gradient_norm(t)
     sigma = _robust_sigma(dist[inliers])
-    degeneracy = start_degeneracy(design, inliers, sigma) if sigma > 0 else (
-        1.0 if rank < d - 1 else 0.0)
     n_in = int(np.count_nonzero(inliers))
+    if sigma > 0:
+        degeneracy = view_coincidence(t1, t2, n_in, sigma, thr)
+        end_degeneracy = view_coincidence(t3, t2, n_in, sigma, thr)
+    else:  # noise-free: the rank says it all
+        degeneracy = 1.0 if rank < d - 1 else 0.0
+        end_degeneracy = degeneracy
     trustworthy = bool(n_in >= max(cfg.min_inliers, d) and degeneracy <= cfg.max_degeneracy)
     T = t.reshape(2, 2, 2)
     return TensorEstimate(
         tensor=T, inliers=inliers, residuals_rad=transfer_residuals(T, t1, t2, t3),
-        trustworthy=trustworthy, degeneracy=degeneracy, theta1=t1, theta2=t2, theta3=t3,
+        trustworthy=trustworthy, degeneracy=degeneracy, end_degeneracy=end_degeneracy,
+        theta1=t1, theta2=t2, theta3=t3,
         method=method, iterations=tried, threshold_rad=thr,
         info={"rank": rank, "sigma_rad": sigma, "sampson_rad": dist},
     )

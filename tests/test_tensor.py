@@ -203,6 +203,26 @@ def test_start_degeneracy_is_flagged_untrustworthy():
     assert not est.trustworthy and est.degeneracy == 1.0
 
 
+def test_coincident_centres_with_a_heading_change_are_flagged():
+    """Rotating in place (no baseline) is the same degeneracy as C2 = C1: a tensor family
+    fits. A test on the (i, j)-antisymmetric family alone would miss it."""
+    rng = np.random.default_rng(11)
+    c1 = (-8.0, -12.0, math.radians(-33.69))
+    for dphi in (0.3, -1.2, 2.5):
+        c2 = (c1[0], c1[1], c1[2] + dphi)
+        est = estimate_tensor(*scene(rng, c1, c2, noise_deg=0.2, outlier_ratio=0.3)[0], rng=rng)
+        assert not est.trustworthy and est.degeneracy > 0.6, (dphi, est.degeneracy)
+
+
+def test_end_degeneracy_grows_near_the_target_without_distrust():
+    rng = np.random.default_rng(12)
+    c1 = (-8.0, -12.0, math.radians(-33.69))
+    far = estimate_tensor(*scene(rng, c1, (2.4, -3.2, 0.4), noise_deg=0.2)[0], rng=rng)
+    near = estimate_tensor(*scene(rng, c1, (0.006, -0.008, 0.4), noise_deg=0.2)[0], rng=rng)
+    assert far.end_degeneracy < 0.1 < 0.6 < near.end_degeneracy
+    assert near.trustworthy  # the controller still acts on it (y and T122/T112 are defined)
+
+
 def test_short_baselines_report_worse_conditioning_than_long_ones():
     rng = np.random.default_rng(8)
     c1 = (-8.0, -12.0, math.radians(-33.69))
@@ -212,7 +232,8 @@ def test_short_baselines_report_worse_conditioning_than_long_ones():
         vals = [estimate_tensor(*scene(rng, c1, c2, noise_deg=0.2, outlier_ratio=0.2)[0],
                                 rng=rng).degeneracy for _ in range(8)]
         medians.append(float(np.median(vals)))
-    assert all(a > b for a, b in zip(medians, medians[1:])), medians
+    assert all(a >= b for a, b in zip(medians, medians[1:])), medians
+    assert medians[0] > 0.6 and medians[-1] < 0.1, medians
     c2 = (c1[0] + 2.4, c1[1] + 3.2, c1[2])
     assert estimate_tensor(*scene(rng, c1, c2, noise_deg=0.2)[0], rng=rng).trustworthy
 
