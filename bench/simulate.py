@@ -25,7 +25,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 
 from firmware_py.control import ControllerConfig  # noqa: E402
-from firmware_py.simulation import (PAPER_POSES, SimulationConfig, run,  # noqa: E402
+from hil_sim.offline import (PAPER_POSES, SimulationConfig, run,  # noqa: E402
                                     spread_poses)
 
 

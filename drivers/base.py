@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from firmware_py.angles import wrap_array
+
 
 class DriverError(RuntimeError):
     """A driver cannot do what it was asked (bus down, peer refused, bad config)."""
@@ -70,7 +72,7 @@ class BearingFrame:
             raise BadFrameError("bearing frame has duplicate feature ids")
         keep = np.isfinite(brg)
         ids_arr, brg = ids_arr[keep], brg[keep]
-        brg = np.pi - np.mod(np.pi - brg, 2.0 * np.pi)  # wrap into (-pi, pi]
+        brg = wrap_array(brg)
         ids_arr.setflags(write=False)
         brg.setflags(write=False)
         return BearingFrame(ids=ids_arr, bearings=brg, stamp=float(stamp), seq=int(seq))

@@ -38,6 +38,7 @@ from typing import Callable
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from drivers.base import BaseDriver, BaseFeedback, DriverError
+from firmware_py.angles import wrap
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402  (MAVLINK20 must be set before the import)
@@ -111,7 +112,7 @@ def paper_velocity(vx_forward: float, yaw_rate: float) -> tuple[float, float]:
 def pose_to_ned(x: float, z: float, phi: float) -> tuple[float, float, float]:
     """Paper pose (x m, z m, phi rad) -> (north m, east m, yaw rad in (-pi, pi])."""
     yaw = -phi
-    return float(z), float(x), math.pi - (math.pi - yaw) % (2.0 * math.pi)
+    return float(z), float(x), wrap(yaw)
 
 
 def ned_to_pose(north: float, east: float, yaw: float) -> tuple[float, float, float]:

@@ -31,7 +31,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from firmware_py import tensor_pose
-from firmware_py.tensor import TensorError, TensorEstimate, normalize
+from firmware_py.angles import wrap as _wrap
+from firmware_py.tensor import TensorError, TensorEstimate, normalize, tensor_rate
 
 __all__ = ["ControllerConfig", "ControlOutput", "HomingController", "LAW_CODES",
            "decoupling_matrix"]
@@ -142,9 +143,6 @@ def _clip(x: float, lim: float) -> float:
     return max(-lim, min(lim, x))
 
 
-def _wrap(a: float) -> float:
-    return math.pi - (math.pi - a) % (2.0 * math.pi)
-
 
 class HomingController:
     """Stateful homing law; see the module docstring. Never raises on bad estimates."""
@@ -182,6 +180,7 @@ class HomingController:
         self._t_switch: float | None = None
         self._done = False
         self._last_t: float | None = None
+        self._boot_last: tuple | None = None    # (unit tensor (8,), v, w, t) of the last bootstrap cycle
 
     @property
     def phi1(self) -> float | None:
@@ -253,8 +252,24 @@ class HomingController:
         r = complex(math.cos(phi1), math.sin(phi1)) * mu
         return r.imag, r.real
 
+    def _from_estimator(self, estimate: TensorEstimate | None) -> bool:
+        """Take phi1 and t1 from an estimate that carries them (resection estimates:
+        `firmware_py.estimator`), unless phi1 is given or fixed. True when taken."""
+        if (estimate is None or estimate.phi1 is None or estimate.t1 is None
+                or self._phi1_given is not None or self.config.phi1_mode == "zero"):
+            return False
+        phi1, (tx1, tz1) = float(estimate.phi1), (float(e) for e in estimate.t1)
+        n = math.hypot(tx1, tz1)
+        if not (math.isfinite(phi1) and math.isfinite(n) and n > 0.0):
+            return False
+        self._phi1, self._t1 = phi1, (tx1 / n, tz1 / n)
+        self._phi1_latched = True
+        return True
+
     def _init_geometry(self, estimate: TensorEstimate, T: np.ndarray) -> None:
         """Memorise t1 (target in the initial view, unit, right sign)."""
+        if self._from_estimator(estimate):
+            return
         g = tensor_pose.recover_geometry(
             TensorEstimate(tensor=T / np.linalg.norm(T), inliers=estimate.inliers,
                            residuals_rad=estimate.residuals_rad, trustworthy=True,
@@ -263,8 +278,9 @@ class HomingController:
             phi1=self._phi1)
         self._t1 = g.t1
 
-    def _try_estimate_phi1(self, estimate: TensorEstimate, unit: np.ndarray) -> bool:
-        if self._phi1_latched:
+    def _try_estimate_phi1(self, estimate: TensorEstimate, unit: np.ndarray,
+                           t: float | None = None) -> bool:
+        if self._from_estimator(estimate) or self._phi1_latched:
             return True
         cond = tensor_pose.conditioning(unit)
         if cond < self.config.bootstrap_min_conditioning:
@@ -274,9 +290,43 @@ class HomingController:
                            residuals_rad=estimate.residuals_rad, trustworthy=True,
                            degeneracy=estimate.degeneracy, theta1=estimate.theta1,
                            theta2=estimate.theta2, theta3=estimate.theta3, sign_known=True))
-        self._phi1 = g.phi1
+        phi1 = g.phi1
+        if np.asarray(estimate.theta1).size == 0:
+            # no bearings (a metric tensor): the candidates (two roots, phi1 or phi1 + pi)
+            # give the same tensor and the near-start prior cannot split the two roots on a
+            # short baseline; the tensor's response to the last cycle's motion does
+            phi1 = self._motion_branch(unit, t)
+            if phi1 is None:
+                return False
+        self._phi1 = phi1
         self._phi1_latched = True
         return True
+
+    def _motion_branch(self, unit: np.ndarray, t: float | None) -> float | None:
+        """The candidate phi1 (`tensor_pose.decompose`) that best predicts the change of the
+        unit tensor since the last bootstrap cycle by eq. (7): the turn part (independent of
+        phi1) plus a positive multiple (1 / |T| in m, unknown) of the forward part. None
+        when there was no forward motion to judge by."""
+        if self._boot_last is None or t is None:
+            return None
+        u0, v, w, t0 = self._boot_last
+        dt = t - t0
+        if not (dt > 0.0 and abs(v) > 0.0):
+            return None
+        u = unit.reshape(8)
+        proj = np.eye(8) - np.outer(u, u)          # changes of a unit tensor are tangential
+        r = (u - u0) / dt - proj @ tensor_rate(unit, 0.0, 0.0, w).reshape(8)
+        best, best_res = None, math.inf
+        for cand in tensor_pose.decompose(unit, signs=(1,)):
+            fwd = proj @ tensor_rate(unit, cand.phi1, v, 0.0).reshape(8)
+            ff = float(fwd @ fwd)
+            if not ff > 0.0:
+                continue
+            a = float(fwd @ r) / ff
+            res = float(np.linalg.norm(r - a * fwd)) if a > 0.0 else math.inf
+            if res < best_res:
+                best, best_res = cand.phi1, res
+        return best
 
     # ------------------------------------------------------------------ step
     def step(self, t: float, estimate: TensorEstimate | None) -> ControlOutput:
@@ -309,6 +359,8 @@ class HomingController:
                 return self._bootstrap(t, estimate)
             if not estimate.trustworthy:
                 return self._invalid("untrustworthy")
+            if self._t1 is not None:
+                self._from_estimator(estimate)    # the estimator may refine phi1 and t1
             unit = self._oriented_unit(estimate)
             if self.config.strategy == "paper" and not self._phi1_latched:
                 self._try_estimate_phi1(estimate, unit)
@@ -332,7 +384,7 @@ class HomingController:
         ready = estimate.trustworthy and elapsed >= c.bootstrap_min_duration
         if ready:
             unit = self._oriented_unit(estimate)
-            if self._try_estimate_phi1(estimate, unit):
+            if self._try_estimate_phi1(estimate, unit, t):
                 T, nrm = self._normalised(unit)
                 self._init_geometry(estimate, T)
                 self._prev_unit, self._prev = unit, T
@@ -341,7 +393,11 @@ class HomingController:
         if elapsed >= c.bootstrap_max_duration:
             return self._invalid("bootstrap_timeout", **diag)
         diag["conditioning"] = tensor_pose.conditioning(estimate.tensor)
-        return self._out(c.bootstrap_speed, c.bootstrap_turn_rate, "bootstrap", diag)
+        out = self._out(c.bootstrap_speed, c.bootstrap_turn_rate, "bootstrap", diag)
+        if estimate.sign_known:   # for `_motion_branch`: this cycle's tensor and command
+            u = np.asarray(estimate.tensor, dtype=float).reshape(8)
+            self._boot_last = (u / float(np.linalg.norm(u)), out.v, out.w, t)
+        return out
 
     def _align(self, t: float, T: np.ndarray, nrm: float) -> ControlOutput:
         c = self.config

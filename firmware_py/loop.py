@@ -24,6 +24,8 @@ Per cycle (see docs/runtime.md):
 5. `Supervisor.filter` limits the command; it goes to ``driver.send_velocity`` every
    cycle after arming (zeros included: they feed the base's command watchdog);
 6. the cycle is recorded (`firmware_py.records`).
+Every phase change is also sent to ``driver.notify(text)`` when the driver has it (MAVLink:
+STATUSTEXT for the ground station; a fault with ``severity=3``, MAV_SEVERITY_ERROR).
 The controller's time ``t`` (s) starts at 0 when bootstrap begins and does not advance
 while the run holds (its references of eq. 17 wait for the robot).
 """
@@ -50,6 +52,9 @@ from firmware_py.views import form_triplets
 
 log = logging.getLogger("tt1d.loop")
 
+#: Severity passed to ``driver.notify`` for a fault (MAV_SEVERITY_ERROR; the syslog scale).
+NOTIFY_SEVERITY_ERROR = 3
+
 
 class LoopConfig(BaseModel):
     """The fixed-rate loop.
@@ -58,7 +63,8 @@ class LoopConfig(BaseModel):
     max_frame_age:     a bearing frame older than this is stale (hold), s.
     min_triplets:      the initial view needs this many features shared with the target.
     spin_s:            busy-wait at the end of each sleep to cut wake-up jitter, s.
-    time_scale:        simulated seconds per wall second (sim transport only; 1 = real time).
+    time_scale:        simulated seconds per wall second (sim transport, or a HIL simulator
+                       peer with ``transport.hil``; 1 = real time).
     realtime_priority: SCHED_FIFO priority to request (1-99; None: normal scheduling).
     """
 
@@ -156,16 +162,12 @@ class LoopResult:
 
 
 def make_estimator(config=None, rng: np.random.Generator | None = None):
-    """A callable (theta1, theta2, theta3) -> TensorEstimate using
-    `firmware_py.tensor.estimate_tensor` with the estimation config and a seeded rng."""
-    from firmware_py.tensor import estimate_tensor
+    """The run's estimator: a callable (theta1, theta2, theta3) -> TensorEstimate
+    (`firmware_py.estimator.OnlineEstimator`: tensor estimates, then resection once the
+    baseline suffices) with the estimation config and a seeded rng."""
+    from firmware_py.estimator import OnlineEstimator
 
-    rng = rng if rng is not None else np.random.default_rng(0)
-
-    def estimate(theta1, theta2, theta3):
-        return estimate_tensor(theta1, theta2, theta3, rng=rng, config=config)
-
-    return estimate
+    return OnlineEstimator(config, rng if rng is not None else np.random.default_rng(0))
 
 
 def _finite_or_nan(x) -> float:
@@ -259,6 +261,21 @@ class FirmwareLoop:
     def _on_transition(self, tr: Transition) -> None:
         self._event(tr.t, "phase", f"{tr.source} -> {tr.target}: {tr.cause}",
                     source=str(tr.source), target=str(tr.target), cause=tr.cause)
+        self._notify(f"tt1d: phase {tr.target} ({tr.cause})", fault=tr.target is Phase.FAULT)
+
+    def _notify(self, text: str, fault: bool = False) -> None:
+        """Tell the operator through the driver when it can (MAVLink STATUSTEXT to the
+        ground station: `notify(text, severity)`); never raises, never blocks the cycle."""
+        notify = getattr(self.driver, "notify", None)
+        if not callable(notify):
+            return
+        try:
+            if fault:
+                notify(text, severity=NOTIFY_SEVERITY_ERROR)
+            else:
+                notify(text)
+        except Exception:  # noqa: BLE001 - a broken notification must not stop the robot
+            log.exception("driver notify failed")
 
     def _fault(self, now: float, cause: str) -> None:
         self.supervisor.trip(cause)

@@ -19,6 +19,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from firmware_py.angles import wrap_array as _wrap
+
 #: Flattened index of each named element, e.g. IDX["121"] == 2.
 IDX = {f"{i}{j}{k}": 4 * (i - 1) + 2 * (j - 1) + (k - 1)
        for i in (1, 2) for j in (1, 2) for k in (1, 2)}
@@ -109,6 +111,9 @@ class TensorEstimate:
                    free direction leaves the controller's outputs y and T122/T112 alone.
     theta1..3:     the input bearings (rad, wrapped), kept for the sign (cheirality) test.
     sign_known:    True when the sign of `tensor` is physically right (metric tensors).
+    phi1, t1:      the initial view's heading (rad) and the target's unit direction in it
+                   (tx1, tz1), when the estimator knows them (`firmware_py.estimator`
+                   resection estimates); None otherwise.
     """
 
     tensor: np.ndarray
@@ -125,6 +130,8 @@ class TensorEstimate:
     sign_known: bool = False
     end_degeneracy: float = 0.0
     info: dict = field(default_factory=dict)
+    phi1: float | None = None
+    t1: tuple[float, float] | None = None
 
     @property
     def n_inliers(self) -> int:
@@ -176,6 +183,16 @@ class EstimationConfig(BaseModel):
     min_inliers: int = Field(8, ge=5)
     max_degeneracy: float = Field(0.3, gt=0.0, le=1.0)
     """An estimate whose `degeneracy` exceeds this is not trustworthy (no baseline yet)."""
+    resection: bool = True
+    """Online estimation (`firmware_py.estimator`): once the baseline suffices, resect the
+    current view against the fixed initial and target views instead of estimating a new
+    tensor every frame (well posed at the target). False: the raw per-frame estimate."""
+    baseline_parallax_ratio: float = Field(0.1, gt=0.0, le=1.0)
+    """The initial view's geometry is fixed when the median `estimator.start_parallax`
+    (noise / parallax) of the last `baseline_window` estimates is <= this."""
+    baseline_window: int = Field(5, ge=1, le=100)
+    triangulation_min_parallax_deg: float = Field(2.0, gt=0.0, lt=90.0)
+    """Points seen from views 1 and 3 under a smaller angle are not used by the resection."""
 
 
 _DEFAULT_CONFIG = EstimationConfig()
@@ -397,11 +414,6 @@ def _refine(design: _Design, B: np.ndarray, dist: np.ndarray, thr_max: float,
     return x, inliers, thr
 
 
-def _wrap(a):
-    """Angles wrapped into (-pi, pi]."""
-    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
-
-
 def view_coincidence(theta_a: np.ndarray, theta_b: np.ndarray, support_of: int,
                      sigma_full: float, thr: float, candidates: int = 64) -> float:
     """How well a pure rotation (same centre: theta_b = theta_a - phi) explains two views,
@@ -445,7 +457,7 @@ def _validated(theta1, theta2, theta3) -> tuple[np.ndarray, np.ndarray, np.ndarr
         if not np.all(np.isfinite(a)):
             raise TensorError(f"{name} has {int(np.count_nonzero(~np.isfinite(a)))} "
                               "non-finite bearings")
-        arrays.append(np.pi - np.mod(np.pi - a, 2.0 * np.pi))  # wrap into (-pi, pi]
+        arrays.append(_wrap(a))
     if not (arrays[0].size == arrays[1].size == arrays[2].size):
         raise TensorError(f"bearing arrays differ in length: "
                           f"{arrays[0].size}, {arrays[1].size}, {arrays[2].size}")

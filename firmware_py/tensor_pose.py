@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from firmware_py.angles import wrap as _wrap
 from firmware_py.tensor import TensorError, TensorEstimate
 
 __all__ = ["Candidate", "Geometry", "complex_parts", "decompose", "cheirality_score",
@@ -81,9 +82,6 @@ class Geometry:
     conditioning: float
     n_candidates: int
 
-
-def _wrap(a: float) -> float:
-    return math.pi - (math.pi - a) % (2.0 * math.pi)
 
 
 def _checked(T) -> np.ndarray:

@@ -8,7 +8,7 @@ the mid-step heading phi + w dt / 2, which is exact for every w and smooth in th
 straight-line limit w -> 0 (no division by w).
 
 The model is pure (no clock, no I/O) and shared by the offline simulator
-(`firmware_py.simulation`) and the real-time HIL simulators. Optional limits
+(`hil_sim.offline`) and the real-time HIL simulators. Optional limits
 (`PlantConfig`) saturate the commanded speeds and their rates of change
 (zero-order hold of the rate-limited command over each step); an optional history
 records every step.
@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+
+from firmware_py.angles import wrap
 
 
 class PlantConfig(BaseModel):
@@ -51,9 +53,7 @@ def _finite(name: str, value) -> float:
     return f
 
 
-def wrap_angle(a: float) -> float:
-    """Angle wrapped into (-pi, pi], rad."""
-    return math.pi - (math.pi - a) % (2.0 * math.pi)
+wrap_angle = wrap   # re-exported: the one home is firmware_py.angles
 
 
 def arc_step(pose, v: float, w: float, dt: float) -> tuple[float, float, float]:

@@ -15,7 +15,7 @@ import math
 import pytest
 
 from firmware_py.control import ControllerConfig
-from firmware_py.simulation import PAPER_POSES, SimulationConfig, run, spread_poses
+from hil_sim.offline import PAPER_POSES, SimulationConfig, run, spread_poses
 
 
 def rad(p):

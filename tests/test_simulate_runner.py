@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from firmware_py.simulation import (SimulationConfig, parse_pose, run,
+from hil_sim.offline import (SimulationConfig, parse_pose, run,
                                     sign_changes_per_second, spread_poses)
 from firmware_py.tensor import metric_tensor, normalize
 from hil_sim.plant import arc_step

@@ -14,7 +14,7 @@ import math
 import sys
 
 from firmware_py.app.simulate import UsageError, add_common, load_sections
-from firmware_py.simulation import PAPER_POSES, run
+from hil_sim.offline import PAPER_POSES, run
 from hil_sim.plant import wrap_angle
 
 #: Table I of the paper: final (x cm, z cm, phi deg) per initial pose, for phi1 known and

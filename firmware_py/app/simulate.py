@@ -20,7 +20,7 @@ import sys
 
 from pydantic import BaseModel, ValidationError
 
-from firmware_py.simulation import SimulationConfig, SimulationResult, parse_pose, run
+from hil_sim.offline import SimulationConfig, SimulationResult, parse_pose, run
 from firmware_py.tensor import EstimationConfig
 from hil_sim.plant import PlantConfig
 

@@ -30,10 +30,10 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from firmware_py.angles import wrap_array
 
-def wrap_angle(a) -> np.ndarray:
-    """Wrap angles (rad) into (-pi, pi]."""
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
+
+wrap_angle = wrap_array   # re-exported: the one home is firmware_py.angles
 
 
 class CameraConfig(BaseModel):

@@ -10,7 +10,7 @@ Two tensor sources:
                 view is a frame taken at the origin (heading 0) before the run, the
                 initial view the first frame at the initial pose; each cycle's frame is
                 joined with both (`views.form_triplets`) and estimated by
-                `tensor.estimate_tensor` (RANSAC; its own seeded Generator).
+                `estimator.OnlineEstimator` (tensor RANSAC, then resection; own seeded rng).
 Everything random comes from one integer seed (numpy SeedSequence spawned into the world,
 the sensor and the estimator streams), so a run is reproducible bit for bit.
 """
@@ -25,7 +25,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from firmware_py.tensor import (EstimationConfig, TensorError, TensorEstimate,
-                                estimate_tensor, metric_tensor, normalize)
+                                metric_tensor, normalize)
+from firmware_py.estimator import OnlineEstimator
 from firmware_py.views import form_triplets
 from hil_sim.plant import PlantConfig, Unicycle, wrap_angle
 from hil_sim.sensor import BearingSensor, SensorConfig
@@ -238,6 +239,7 @@ def run(initial_pose, controller_config=None, config: SimulationConfig | None = 
 
     world_ss, sensor_ss, est_ss = np.random.SeedSequence(int(seed)).spawn(3)
     est_rng = np.random.default_rng(est_ss)
+    estimator = OnlineEstimator(estimation, est_rng)
     bearings = cfg.tensor == "bearings"
     if bearings:
         world = LandmarkWorld.random(np.random.default_rng(world_ss), cfg.world,
@@ -269,8 +271,7 @@ def run(initial_pose, controller_config=None, config: SimulationConfig | None = 
             tr = form_triplets(initial_view, frame, target_view)
             n_tr = len(tr)
             try:
-                est = estimate_tensor(tr.theta1, tr.theta2, tr.theta3, rng=est_rng,
-                                      config=estimation)
+                est = estimator(tr.theta1, tr.theta2, tr.theta3)
                 n_in = est.n_inliers
             except TensorError:
                 est = None

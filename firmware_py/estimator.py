@@ -1,0 +1,157 @@
+"""The online estimator of a homing run: tensor estimates until the baseline is long enough,
+then resection of the current view against the fixed initial and target views.
+
+`OnlineEstimator` is what the loop calls for every new frame ((theta1, theta2, theta3) in,
+`TensorEstimate` out; the tensor's single home stays `firmware_py.tensor`):
+
+1. **baseline**: `tensor.estimate_tensor` on the triplets. The estimate is passed on as
+   untrustworthy (the controller keeps its bootstrap motion) until the start parallax of
+   the last `baseline_window` trustworthy estimates (`start_parallax`, about noise /
+   parallax) has a median <= `baseline_parallax_ratio`. Then the geometry of the initial
+   view in the target frame is fixed from them (`tensor_pose.recover_geometry`: phi1 and
+   the target's direction in view 1; circular medians over the window), |t1| = 1.
+2. **resection**: every frame, the triplets are triangulated from views 1 and 3
+   (`resection.triangulate`) and the current view is resected (`resection.resect`). The
+   result is handed on as the metric tensor (eq. 3) of the two poses, unit norm, with its
+   sign known, phi1 and t1 attached (`TensorEstimate.phi1`, `.t1`): the controller's
+   laws run on it unchanged. Unlike a per-frame tensor estimate it stays well posed at the
+   target (docs/estimation.md, "Resection").
+
+Deterministic given the rng. With `EstimationConfig.resection` False, step 1 only (the
+paper's use of the raw estimate).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from firmware_py import tensor_pose
+from firmware_py.angles import wrap, wrap_array
+from firmware_py.resection import resect, triangulate
+from firmware_py.tensor import (EstimationConfig, TensorError, TensorEstimate, estimate_tensor,
+                                metric_tensor, target_in_camera)
+
+__all__ = ["OnlineEstimator", "start_parallax"]
+
+
+def start_parallax(estimate: TensorEstimate) -> float:
+    """How short the baseline between the initial and the current view still is, in [0, 1]:
+    sqrt(2) sigma / spread, sigma the estimate's robust residual scale (rad) and spread the
+    robust scale (1.4826 MAD) of the inliers' bearing differences theta2 - theta1 about
+    their median (a pure rotation moves every bearing alike). About 1 with no baseline,
+    about noise / parallax after; rotation-invariant, scale-free. 0 for exact data (no
+    residual scale); 1 with fewer than 5 inliers."""
+    th1 = np.asarray(estimate.theta1, dtype=float).reshape(-1)
+    th2 = np.asarray(estimate.theta2, dtype=float).reshape(-1)
+    mask = np.asarray(estimate.inliers, dtype=bool).reshape(-1)
+    try:
+        sigma = float(estimate.info.get("sigma_rad", 0.0))
+    except (AttributeError, TypeError, ValueError):
+        sigma = 0.0
+    if th1.size == 0 or th1.size != th2.size or mask.size != th1.size:
+        return 0.0
+    if not (math.isfinite(sigma) and sigma > 0.0):
+        return 0.0
+    d = th2[mask] - th1[mask]
+    if d.size < 5:
+        return 1.0
+    c = math.atan2(float(np.sin(d).mean()), float(np.cos(d).mean()))
+    d = wrap_array(d - c)
+    d = d - float(np.median(d))
+    spread = 1.4826 * float(np.median(np.abs(d)))
+    if not spread > 0.0:
+        return 1.0
+    return float(min(1.0, math.sqrt(2.0) * sigma / spread))
+
+
+def _circular_median(angles: list[float]) -> float:
+    """The sample angle minimising the summed absolute wrapped deviation, rad."""
+    a = np.asarray(angles, dtype=float)
+    dev = np.abs(wrap_array(a[:, None] - a[None, :])).sum(axis=1)
+    return float(a[int(np.argmin(dev))])
+
+
+class OnlineEstimator:
+    """Callable (theta1, theta2, theta3) -> TensorEstimate; see the module docstring.
+    Raises `TensorError` on bad bearings or when no estimate can be made (the loop holds)."""
+
+    def __init__(self, config: EstimationConfig | None = None,
+                 rng: np.random.Generator | None = None):
+        self.config = config or EstimationConfig()
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the baseline stage (a new run, a new initial view)."""
+        self._window: list[tuple[float, float, float]] = []   # (parallax, phi1, beta1)
+        self.pose1: tuple[float, float, float] | None = None  # initial view, |t1| = 1
+
+    @property
+    def stage(self) -> str:
+        return "baseline" if self.pose1 is None else "resection"
+
+    def __call__(self, theta1, theta2, theta3) -> TensorEstimate:
+        if self.pose1 is None:
+            est = estimate_tensor(theta1, theta2, theta3, rng=self.rng, config=self.config)
+            if not self.config.resection:
+                return est
+            if not self._baseline(est):
+                return replace(est, trustworthy=False,
+                               info={**est.info, "stage": "baseline"})
+        return self._resect(theta1, theta2, theta3)
+
+    # ---------------------------------------------------------------- baseline
+    def _baseline(self, est: TensorEstimate) -> bool:
+        """Collect the window; fix pose1 once its parallax suffices. True when fixed."""
+        c = self.config
+        if not est.trustworthy:
+            self._window.clear()
+            return False
+        try:
+            g = tensor_pose.recover_geometry(est)
+        except TensorError:
+            return False
+        self._window.append((start_parallax(est), g.phi1, math.atan2(g.t1[0], g.t1[1])))
+        del self._window[:-c.baseline_window]
+        if len(self._window) < c.baseline_window:
+            return False
+        if float(np.median([w[0] for w in self._window])) > c.baseline_parallax_ratio:
+            return False
+        phi1 = _circular_median([w[1] for w in self._window])
+        beta1 = _circular_median([w[2] for w in self._window])
+        self.pose1 = tensor_pose.pose_from_target((math.sin(beta1), math.cos(beta1)), phi1)
+        return True
+
+    # ---------------------------------------------------------------- resection
+    def _resect(self, theta1, theta2, theta3) -> TensorEstimate:
+        c = self.config
+        try:
+            th = [np.asarray(a, dtype=float).reshape(-1) for a in (theta1, theta2, theta3)]
+        except (TypeError, ValueError):
+            raise TensorError("bearings are not arrays of numbers") from None
+        if not (th[0].size == th[1].size == th[2].size):
+            raise TensorError(f"bearing arrays differ in length: {th[0].size}, "
+                              f"{th[1].size}, {th[2].size}")
+        if not all(np.all(np.isfinite(a)) for a in th):
+            raise TensorError("non-finite bearings")
+        th = [wrap_array(a) for a in th]
+        pts, _ = triangulate(th[0], th[2], self.pose1, c.triangulation_min_parallax_deg)
+        r = resect(th[1], pts, threshold_rad=math.radians(c.threshold_deg), rng=self.rng,
+                   min_inliers=c.min_inliers)
+        T = metric_tensor(self.pose1, r.pose)
+        norm = float(np.linalg.norm(T))
+        if not (math.isfinite(norm) and norm > 0.0):
+            raise TensorError("resected tensor vanishes")
+        t1 = target_in_camera(self.pose1)
+        return TensorEstimate(
+            tensor=T / norm, inliers=r.inliers, residuals_rad=r.residuals_rad,
+            trustworthy=r.n_inliers >= c.min_inliers, degeneracy=0.0, theta1=th[0],
+            theta2=th[1], theta3=th[2], method="resection", threshold_rad=math.radians(
+                c.threshold_deg), sign_known=True, end_degeneracy=0.0,
+            phi1=wrap(self.pose1[2]), t1=(float(t1[0]), float(t1[1])),
+            info={"stage": "resection", "sigma_rad": r.sigma_rad, "norm": norm,
+                  "pose2": r.pose, "pose_sigma": tuple(
+                      float(math.sqrt(max(v, 0.0))) for v in np.diag(r.covariance))})
