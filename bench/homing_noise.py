@@ -36,7 +36,7 @@ ROOM_POSES = ((-0.55, -1.35, -35.0), (0.8, -1.1, 25.0), (-1.2, -0.6, 80.0), (0.4
 
 #: The controller settings the room-scale scene needs (config/default.yaml `controller`).
 ROOM_CONTROLLER = {"tau": 12.0, "metric_normaliser": 1.5, "bootstrap_speed": 0.05,
-                   "bootstrap_max_duration": 10.0, "k_w": 1.0}
+                   "bootstrap_max_duration": 25.0, "k_w": 1.0}
 
 
 def scene(scale: str, noise: float, outliers: float, landmarks: int | None, rate: float | None):

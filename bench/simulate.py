@@ -1,14 +1,13 @@
 """Benchmark of the offline simulator, and the acceptance sweeps of issue 3.
 
     python bench/simulate.py [--json]               # speed: simulated s per wall s
-    python bench/simulate.py --acceptance [--json]  # + the four acceptance sweeps (minutes)
-    python bench/simulate.py --acceptance --seeds 10 --noise 0.2 0.5
+    python bench/simulate.py --acceptance [--json]  # + the metric acceptance sweeps
 
 Speed: a `paper` run in metric mode at 100 Hz (goal: a 160 s run in under 1 s wall) and an
 `aligned` run in bearings mode (100 landmarks, 0.2 deg, 20 % outliers, 20 Hz).
 Acceptance (issue 3): paper/metric 4 poses x phi1 {known, zero} (<= 2 cm, 0.5 deg);
-aligned/metric the 4 poses + 20 spread poses (<= 0.5 cm, 0.1 deg); aligned/bearings the 4
-poses x N seeds at each noise level (every run <= 10 cm and 1 deg, median <= 5 cm).
+aligned/metric the 4 poses + 20 spread poses (<= 0.5 cm, 0.1 deg). The bearings sweeps
+(4 poses x N seeds per noise level, both scales) are bench/homing_noise.py.
 """
 
 from __future__ import annotations
@@ -73,7 +72,7 @@ def _summary(rows, cm, deg, median_cm=None) -> dict:
             "pass": ok, "rows": rows}
 
 
-def acceptance(seeds: int, noises: list[float]) -> dict:
+def acceptance() -> dict:
     out = {}
     rows = []
     for mode in ("known", "zero"):
@@ -86,13 +85,6 @@ def acceptance(seeds: int, noises: list[float]) -> dict:
     rows = [_row(run(rad(p), ctrl, SimulationConfig(tensor="metric"), record=False))
             for p in list(PAPER_POSES) + spread_poses(20)]
     out["aligned_metric"] = _summary(rows, 0.5, 0.1)
-    for noise in noises:
-        sim = SimulationConfig(tensor="bearings", rate_hz=20.0)
-        sim = sim.model_copy(update={"sensor": sim.sensor.model_copy(
-            update={"noise_deg": noise, "outlier_ratio": 0.2})})
-        rows = [_row(run(rad(p), ctrl, sim, seed=s, record=False))
-                for p in PAPER_POSES for s in range(seeds)]
-        out[f"aligned_bearings_{noise:g}deg"] = _summary(rows, 10.0, 1.0, 5.0)
     return out
 
 
@@ -101,13 +93,11 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--acceptance", action="store_true", help="also run the acceptance sweeps")
-    ap.add_argument("--seeds", type=int, default=10)
-    ap.add_argument("--noise", type=float, nargs="+", default=[0.2, 0.5])
     ap.add_argument("--repeats", type=int, default=3)
     a = ap.parse_args(argv)
     result = {"speed": [speed("metric", a.repeats), speed("bearings", 1)]}
     if a.acceptance:
-        result["acceptance"] = acceptance(a.seeds, a.noise)
+        result["acceptance"] = acceptance()
     if a.json:
         print(json.dumps(result))
         return 0

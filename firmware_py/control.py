@@ -86,8 +86,11 @@ class ControllerConfig(BaseModel):
     """Forward speed of the bootstrap arc, m/s."""
     bootstrap_turn_rate: float = Field(0.05, ge=-1.0, le=1.0)
     """Turn rate of the bootstrap arc (avoids a baseline collinear with the target), rad/s."""
+    bootstrap_turn_duration: float = Field(10.0, ge=0.0)
+    """The arc turns for this long, then the bootstrap drives straight: a long arc would
+    curl back and stop the baseline from growing (0.5 deg noise at 10-30 m needs ~3 m), s."""
     bootstrap_min_duration: float = Field(0.0, ge=0.0)
-    bootstrap_max_duration: float = Field(15.0, gt=0.0)
+    bootstrap_max_duration: float = Field(40.0, gt=0.0)
     """After this long without a usable estimate the bootstrap stops (zero, valid=False), s."""
     bootstrap_min_conditioning: float = Field(0.02, ge=0.0)
     """phi1 estimation waits for tensor_pose.conditioning >= this (0 at the start)."""
@@ -393,7 +396,8 @@ class HomingController:
         if elapsed >= c.bootstrap_max_duration:
             return self._invalid("bootstrap_timeout", **diag)
         diag["conditioning"] = tensor_pose.conditioning(estimate.tensor)
-        out = self._out(c.bootstrap_speed, c.bootstrap_turn_rate, "bootstrap", diag)
+        turn = c.bootstrap_turn_rate if elapsed < c.bootstrap_turn_duration else 0.0
+        out = self._out(c.bootstrap_speed, turn, "bootstrap", diag)
         if estimate.sign_known:   # for `_motion_branch`: this cycle's tensor and command
             u = np.asarray(estimate.tensor, dtype=float).reshape(8)
             self._boot_last = (u / float(np.linalg.norm(u)), out.v, out.w, t)

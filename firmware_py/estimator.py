@@ -15,7 +15,10 @@ then resection of the current view against the fixed initial and target views.
    result is handed on as the metric tensor (eq. 3) of the two poses, unit norm, with its
    sign known, phi1 and t1 attached (`TensorEstimate.phi1`, `.t1`): the controller's
    laws run on it unchanged. Unlike a per-frame tensor estimate it stays well posed at the
-   target (docs/estimation.md, "Resection").
+   target (docs/estimation.md, "Resection"). Frames `keyframe_spacing` apart are kept
+   (`keyframes` of them) and the initial view's geometry is refined on them
+   (`resection.refine_initial_view`) each time one is added; the frame is then resected
+   again with the refined geometry, so every estimate is self-consistent.
 
 Deterministic given the rng. With `EstimationConfig.resection` False, step 1 only (the
 paper's use of the raw estimate).
@@ -30,7 +33,7 @@ import numpy as np
 
 from firmware_py import tensor_pose
 from firmware_py.angles import wrap, wrap_array
-from firmware_py.resection import resect, triangulate
+from firmware_py.resection import Keyframe, refine_initial_view, resect, triangulate
 from firmware_py.tensor import (EstimationConfig, TensorError, TensorEstimate, estimate_tensor,
                                 metric_tensor, target_in_camera)
 
@@ -88,6 +91,8 @@ class OnlineEstimator:
         """Back to the baseline stage (a new run, a new initial view)."""
         self._window: list[tuple[float, float, float]] = []   # (parallax, phi1, beta1)
         self.pose1: tuple[float, float, float] | None = None  # initial view, |t1| = 1
+        self.keyframes: list[tuple[tuple[float, float], Keyframe]] = []  # (position, frame)
+        self.refinements = 0
 
     @property
     def stage(self) -> str:
@@ -125,6 +130,35 @@ class OnlineEstimator:
         self.pose1 = tensor_pose.pose_from_target((math.sin(beta1), math.cos(beta1)), phi1)
         return True
 
+    # ---------------------------------------------------------------- refinement
+    def _resect_once(self, th):
+        c = self.config
+        pts, _ = triangulate(th[0], th[2], self.pose1, c.triangulation_min_parallax_deg)
+        return resect(th[1], pts, threshold_rad=math.radians(c.threshold_deg), rng=self.rng,
+                      min_inliers=c.min_inliers)
+
+    def _keyframe(self, r, th) -> bool:
+        """Keep this frame if it is `keyframe_spacing` (units of |t1|) from every kept one,
+        then refine the initial view's geometry on the keyframes (`refine_initial_view`).
+        True when pose1 was refined."""
+        c = self.config
+        if c.keyframes < 2 or r.n_inliers < c.min_inliers:
+            return False
+        pos = (float(r.pose[0]), float(r.pose[1]))
+        start = (float(self.pose1[0]), float(self.pose1[1]))
+        if any(math.dist(pos, k[0]) < c.keyframe_spacing for k in self.keyframes) or \
+                math.dist(pos, start) < c.keyframe_spacing:
+            return False
+        m = r.inliers
+        self.keyframes.append((pos, Keyframe(th[0][m], th[1][m], th[2][m])))
+        del self.keyframes[:-c.keyframes]
+        if len(self.keyframes) >= 2:
+            self.pose1, _ = refine_initial_view(self.pose1, [k[1] for k in self.keyframes],
+                                                min_parallax_deg=c.triangulation_min_parallax_deg)
+            self.refinements += 1
+            return True
+        return False
+
     # ---------------------------------------------------------------- resection
     def _resect(self, theta1, theta2, theta3) -> TensorEstimate:
         c = self.config
@@ -138,9 +172,9 @@ class OnlineEstimator:
         if not all(np.all(np.isfinite(a)) for a in th):
             raise TensorError("non-finite bearings")
         th = [wrap_array(a) for a in th]
-        pts, _ = triangulate(th[0], th[2], self.pose1, c.triangulation_min_parallax_deg)
-        r = resect(th[1], pts, threshold_rad=math.radians(c.threshold_deg), rng=self.rng,
-                   min_inliers=c.min_inliers)
+        r = self._resect_once(th)
+        if self._keyframe(r, th):                 # pose1 refined: this frame again with it
+            r = self._resect_once(th)
         T = metric_tensor(self.pose1, r.pose)
         norm = float(np.linalg.norm(T))
         if not (math.isfinite(norm) and norm > 0.0):
@@ -153,5 +187,6 @@ class OnlineEstimator:
                 c.threshold_deg), sign_known=True, end_degeneracy=0.0,
             phi1=wrap(self.pose1[2]), t1=(float(t1[0]), float(t1[1])),
             info={"stage": "resection", "sigma_rad": r.sigma_rad, "norm": norm,
+                  "pose1": self.pose1, "keyframes": len(self.keyframes),
                   "pose2": r.pose, "pose_sigma": tuple(
                       float(math.sqrt(max(v, 0.0))) for v in np.diag(r.covariance))})

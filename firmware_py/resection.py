@@ -37,7 +37,8 @@ import numpy as np
 from firmware_py.angles import wrap_array
 from firmware_py.tensor import TensorError
 
-__all__ = ["ResectionResult", "triangulate", "resect", "camera_from_pose"]
+__all__ = ["ResectionResult", "triangulate", "resect", "camera_from_pose", "refine_initial_view",
+           "Keyframe"]
 
 
 @dataclass(frozen=True)
@@ -209,3 +210,74 @@ def _covariance(pose, points: np.ndarray, sigma: float) -> np.ndarray:
         return np.linalg.inv(J.T @ J) * max(sigma, 1e-12) ** 2
     except np.linalg.LinAlgError:
         return np.full((3, 3), np.inf)
+
+
+@dataclass(frozen=True)
+class Keyframe:
+    """Inlier bearings (rad) of one frame in the three views, kept to refine the initial
+    view's geometry (`refine_initial_view`)."""
+
+    theta1: np.ndarray
+    theta2: np.ndarray
+    theta3: np.ndarray
+
+
+def _keyframe_errors(pose1, frames, min_parallax_deg: float) -> np.ndarray:
+    """Angular errors (rad) of every keyframe's bearings after a least-squares resection
+    against the points triangulated with pose1 (no RANSAC: the frames hold inliers)."""
+    out = []
+    for f in frames:
+        pts, ok = triangulate(f.theta1, f.theta3, pose1, min_parallax_deg)
+        if np.count_nonzero(ok) < 5:
+            out.append(np.full(f.theta2.size, 0.1))
+            continue
+        P, T2 = pts[ok], f.theta2[ok]
+        A = _rows(P, T2)
+        w = np.ones(len(P))
+        q = None
+        for _ in range(3):
+            q = _signed(_constrained(A, w), P, T2)
+            px, pz = _camera_points(q[None, :], P)
+            w = 1.0 / np.maximum(px[0] ** 2 + pz[0] ** 2, 1e-12)
+        e = np.full(f.theta2.size, 0.1)           # unusable rays: a fixed penalty
+        e[ok] = _errors(q[None, :], P, T2)[0]
+        out.append(e)
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def refine_initial_view(pose1, frames, *, iterations: int = 5,
+                        min_parallax_deg: float = 2.0) -> tuple[tuple[float, float, float], float]:
+    """Refine the initial view's geometry (phi1 and the direction of its centre, |t1| = 1
+    fixed) so that the current views of several keyframes resect with the least angular
+    error (Gauss-Newton on 2 parameters, numerical Jacobian, a step is kept only when it
+    lowers the cost). Returns (pose1, rms error rad)."""
+    x, z, phi = (float(p) for p in pose1)
+    r = math.hypot(x, z)
+    par = np.array([math.atan2(z, x), phi])
+
+    def pose(p):
+        return (r * math.cos(p[0]), r * math.sin(p[0]), float(p[1]))
+
+    e = _keyframe_errors(pose(par), frames, min_parallax_deg)
+    cost = float(e @ e)
+    h = 1e-6
+    for _ in range(iterations):
+        J = np.stack([(_keyframe_errors(pose(par + h * d), frames, min_parallax_deg) - e) / h
+                      for d in np.eye(2)], axis=1)
+        try:
+            step = -np.linalg.solve(J.T @ J + 1e-12 * np.eye(2), J.T @ e)
+        except np.linalg.LinAlgError:
+            break
+        for scale in (1.0, 0.5, 0.25):
+            cand = par + scale * step
+            ec = _keyframe_errors(pose(cand), frames, min_parallax_deg)
+            cc = float(ec @ ec)
+            if cc < cost:
+                par, e, cost = cand, ec, cc
+                break
+        else:
+            break
+        if float(np.max(np.abs(scale * step))) < 1e-7:
+            break
+    rms = math.sqrt(cost / e.size) if e.size else 0.0
+    return pose(par), rms

@@ -193,6 +193,12 @@ class EstimationConfig(BaseModel):
     baseline_window: int = Field(5, ge=1, le=100)
     triangulation_min_parallax_deg: float = Field(2.0, gt=0.0, lt=90.0)
     """Points seen from views 1 and 3 under a smaller angle are not used by the resection."""
+    keyframes: int = Field(6, ge=0, le=50)
+    """Resection frames kept (spread along the path) to refine the initial view's geometry
+    after the baseline stage; 0 or 1: no refinement."""
+    keyframe_spacing: float = Field(0.1, gt=0.0)
+    """A frame becomes a keyframe this far (units of the initial distance) from the initial
+    view and every kept keyframe."""
 
 
 _DEFAULT_CONFIG = EstimationConfig()

@@ -95,7 +95,7 @@ def test_resection_estimates_near_the_target_stay_accurate():
         assert math.hypot(x * D1 - c2[0], z * D1 - c2[1]) < 0.005
         assert math.degrees(abs(wrap(phi - c2[2]))) < 0.1
         # the tensor handed on is eq. (3) of the two poses, unit norm, right sign
-        T = metric_tensor(est.pose1, e.info["pose2"])
+        T = metric_tensor(e.info["pose1"], e.info["pose2"])
         assert np.allclose(e.tensor, T / np.linalg.norm(T)) and e.sign_known
         # and the raw estimate there is reported as near the end degeneracy
     raw = estimate_tensor(*v.at((0.002, 0.001, -0.01)), rng=np.random.default_rng(0))
@@ -128,3 +128,28 @@ def test_bad_input_raises_tensor_error_in_both_stages():
         with pytest.raises(TensorError):
             est(*bad)
     assert est.stage == "resection"             # bad frames do not reset the geometry
+
+
+def test_keyframes_refine_the_initial_view_geometry():
+    """phi1 and the direction of C1 fixed on the short baseline are refined on keyframes
+    spread along the path (the estimated path's distortion shrinks)."""
+    def run(keyframes):
+        v = Views(seed=4, noise_deg=0.3)
+        est = OnlineEstimator(EstimationConfig(keyframes=keyframes), np.random.default_rng(4))
+        path = along(C1, np.arange(0.0, 0.25, 0.01))
+        x, z, phi = path[-1]
+        path += [(x * (1 - a), z * (1 - a), phi * (1 - a)) for a in np.linspace(0.05, 1.0, 20)]
+        latched = None
+        for pose in path:
+            est(*v.at(pose))
+            if latched is None and est.stage == "resection":
+                latched = est.pose1
+        def err(p):
+            return (math.degrees(abs(wrap(p[2] - C1[2]))),
+                    math.degrees(abs(wrap(math.atan2(p[1], p[0]) - math.atan2(C1[1], C1[0])))))
+        return err(latched), err(est.pose1), est.refinements
+    before, after, n = run(6)
+    assert n >= 3
+    assert after[0] < 0.6 * before[0] and after[1] < before[1], (before, after)
+    _, same, n0 = run(0)
+    assert n0 == 0 and same == before

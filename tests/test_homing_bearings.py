@@ -18,7 +18,7 @@ from hil_sim.sensor import SensorConfig
 from hil_sim.world import PAPER_SCENE, ROOM_SCENE
 
 #: config/default.yaml's controller section (docs/control.md, "Room scale").
-ROOM = dict(tau=12.0, metric_normaliser=1.5, bootstrap_speed=0.05, bootstrap_max_duration=10.0,
+ROOM = dict(tau=12.0, metric_normaliser=1.5, bootstrap_speed=0.05, bootstrap_max_duration=25.0,
             k_w=1.0)
 NOISY = SensorConfig(noise_deg=0.2, outlier_ratio=0.2)
 
