@@ -17,6 +17,11 @@ pixel. `world_points` casts exact rays for any pixels: the ground truth of tests
 
 Sensor effects (seeded by the numpy `Generator` passed to `render`): exposure gain and
 offset, Gaussian blur, Gaussian pixel noise.
+
+Camera side of the simulator (docs/vision.md, "Rendered camera"): `RenderedCamera` (a frame
+grabber rendering a pose callable on the loop's clock), `make_rendered_source` (camera +
+front end + target view -> the loop's `BearingSource`; what `tt1d hil --camera rendered`
+needs), `build_rendered_loop` (the whole image path in one process, for tests).
 """
 
 from __future__ import annotations
@@ -45,6 +50,9 @@ class RenderConfig(BaseModel):
     blur_sigma:     Gaussian blur, px (0: none).
     exposure_gain:  (min, max) range of a random multiplicative exposure per frame.
     exposure_offset: (min, max) range of a random additive offset, grey levels.
+    frame_rate_hz:  frames per second of the rendered camera (`RenderedCamera`), on the
+                    loop's clock. Render + front end take about 40 ms per 640x480 frame
+                    on this machine, so real-time HIL runs want <= 10 Hz.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -62,6 +70,7 @@ class RenderConfig(BaseModel):
     blur_sigma: float = Field(0.6, ge=0.0, le=20.0)
     exposure_gain: tuple[float, float] = (0.85, 1.15)
     exposure_offset: tuple[float, float] = (-10.0, 10.0)
+    frame_rate_hz: float = Field(10.0, gt=0.0, le=1000.0)
 
 
 @dataclass(frozen=True)
@@ -308,10 +317,23 @@ class Renderer:
         uvu = uv[usable]
         self._theta = camera.bearings(uvu)
         el, del_dpx, px_per_rad = self._elevation(uvu)
-        self._tan_el = np.tan(el)
-        self._footprint_px = del_dpx / np.cos(el) ** 2  # d(tan el)/d(px)
-        self._px_per_rad = px_per_rad
-        self._heights = world.heights()
+        self._tan_el = np.tan(el).astype(np.float32)
+        footprint_px = del_dpx / np.cos(el) ** 2  # d(tan el)/d(px)
+        # mipmap footprint per metre of distance: max(d * footprint_px, d / px_per_rad)
+        self._foot_per_m = (world.resolution * np.maximum(footprint_px, 1.0 / np.maximum(
+            px_per_rad, 1e-9))).astype(np.float32)
+        # heights by object index + 1 (index 0: no object, never "on" an object)
+        self._heights_ext = np.concatenate([[-1.0], world.heights()]).astype(np.float32)
+        # constant per camera: each pixel's place in the azimuth table of `render`
+        n = self.config.azimuth_samples
+        f = (wrap_angle(self._theta) + math.pi) * (n / (2 * math.pi))
+        self._i0 = np.clip(np.floor(f).astype(np.int64), 0, n - 1)
+        a = f - self._i0
+        self._a = a.astype(np.float32)
+        self._a_nearest = (a >= 0.5).astype(np.float32)
+        self._nearest = np.where(a < 0.5, self._i0, self._i0 + 1)
+        self._background = np.where(self._tan_el < 0, np.float32(self.config.floor_level),
+                                    np.float32(self.config.sky_level)).astype(np.float32)
 
     # ------------------------------------------------------------------ geometry
     def _elevation(self, uv: np.ndarray):
@@ -348,7 +370,7 @@ class Renderer:
         obj, d, _ = self.world.cast(x, z, _world_dirs(phi, theta))
         y = self.config.camera_height + d * np.tan(el)
         ok = (obj >= 0) & self.camera.usable(uv)
-        ok &= (y >= 0) & (y <= np.where(obj >= 0, self._heights[np.maximum(obj, 0)], 0))
+        ok &= (y >= 0) & (y <= np.where(obj >= 0, self._heights_ext[obj + 1], 0))
         dirs = _world_dirs(phi, theta)
         xyz = np.full((uv.shape[0], 3), np.nan)
         xyz[ok, 0] = x + dirs[ok, 0] * d[ok]
@@ -367,40 +389,38 @@ class Renderer:
         n = c.azimuth_samples
         tab_theta = -math.pi + 2 * math.pi * np.arange(n + 1) / n
         obj_t, d_t, s_t = world.cast(x, z, _world_dirs(phi, tab_theta))
-        # per-pixel interpolation in the azimuth table
-        f = (wrap_angle(self._theta) + math.pi) * (n / (2 * math.pi))
-        i0 = np.clip(np.floor(f).astype(np.int64), 0, n - 1)
-        a = f - i0
-        o0, o1 = obj_t[i0], obj_t[i0 + 1]
-        same = (o0 == o1) & (o0 >= 0)
-        nearest = np.where(a < 0.5, i0, i0 + 1)
-        obj = np.where(same, o0, obj_t[nearest])
-        d0, d1, s0, s1 = d_t[i0], d_t[i0 + 1], s_t[i0], s_t[i0 + 1]
-        seam = np.abs(s1 - s0) > 0.5   # post texture seam: do not interpolate across
-        with np.errstate(invalid="ignore"):
-            d = np.where(same & ~seam, d0 + a * (d1 - d0), d_t[nearest])
-            s = np.where(same & ~seam, s0 + a * (s1 - s0), s_t[nearest])
-        hit = obj >= 0
-        y = c.camera_height + np.where(hit, d, 0.0) * self._tan_el
-        on_obj = hit & (y >= 0) & (y <= self._heights[np.maximum(obj, 0)])
-        below = ~on_obj & (self._tan_el < 0)
+        # per table interval: interpolate only within one object and not across a post's
+        # texture seam; elsewhere take the nearest table entry
+        interp_t = (obj_t[:-1] == obj_t[1:]) & (obj_t[:-1] >= 0) & (
+            np.abs(s_t[1:] - s_t[:-1]) <= 0.5)
+        d_t = np.where(obj_t >= 0, d_t, 0.0).astype(np.float32)   # no inf in the arithmetic
+        s_t = s_t.astype(np.float32)
+        i0 = self._i0
+        a = np.where(interp_t[i0], self._a, self._a_nearest)
+        obj = obj_t[self._nearest]
+        d0, s0 = d_t[i0], s_t[i0]
+        d = d0 + a * (d_t[i0 + 1] - d0)
+        s = s0 + a * (s_t[i0 + 1] - s0)
+        # height of the hit (no object: d = 0, y = camera height, never on an object)
+        y = np.float32(c.camera_height) + d * self._tan_el
+        on_obj = (y >= 0) & (y <= self._heights_ext[obj + 1])
         w, h = self.camera.size
         img = np.full(h * w, c.outside_level, np.float32)
-        vals = np.where(below, float(c.floor_level), float(c.sky_level)).astype(np.float32)
+        vals = self._background.copy()
         if np.any(on_obj):
             idx = np.flatnonzero(on_obj)
             res = world.resolution
             oo = obj[idx]
-            tx = world._offsets[oo, 0] + s[idx] * res - 0.5
-            ty = world._offsets[oo, 1] + (self._heights[oo] - y[idx]) * res - 0.5
-            foot = res * np.maximum(d[idx] * self._footprint_px[idx],
-                                    d[idx] / self._px_per_rad[idx])
-            level = np.clip(np.floor(np.log2(np.maximum(foot, 1.0))), 0, 3).astype(int)
+            tx = world._offsets[oo, 0].astype(np.float32) + s[idx] * np.float32(res) - 0.5
+            ty = (world._offsets[oo, 1].astype(np.float32)
+                  + (self._heights_ext[oo + 1] - y[idx]) * np.float32(res) - 0.5)
+            foot = d[idx] * self._foot_per_m[idx]
+            level = np.clip(np.floor(np.log2(np.maximum(foot, 1.0))), 0, 3).astype(np.int8)
             for lv in range(4):
                 sel = level == lv
                 if not np.any(sel):
                     continue
-                sc = 0.5 ** lv
+                sc = np.float32(0.5 ** lv)
                 vals[idx[sel]] = _sample(world._atlas[lv], (tx[sel] + 0.5) * sc - 0.5,
                                          (ty[sel] + 0.5) * sc - 0.5)
         img[self._pix] = vals
@@ -409,11 +429,11 @@ class Renderer:
         if rng is not None:
             gain = float(rng.uniform(*c.exposure_gain))
             offset = float(rng.uniform(*c.exposure_offset))
-            img = img * gain + offset
+            img = img * np.float32(gain) + np.float32(offset)
             if c.blur_sigma > 0:
                 img = cv2.GaussianBlur(img, (0, 0), c.blur_sigma)
             if c.noise_std > 0:
-                img = img + rng.normal(0.0, c.noise_std, img.shape).astype(np.float32)
+                img += np.float32(c.noise_std) * rng.standard_normal(img.shape, np.float32)
         elif c.blur_sigma > 0:
             img = cv2.GaussianBlur(img, (0, 0), c.blur_sigma)
         out = np.clip(np.rint(img), 0, 255).astype(np.uint8)
@@ -423,14 +443,17 @@ class Renderer:
 class RenderedCamera:
     """A frame grabber that renders the current true pose (for `tt1d hil --camera rendered`).
 
-    pose_fn: () -> (x, z, phi) of the simulated robot; clock: () -> s (the loop's clock);
-    period: s between frames (frames are rendered on demand, at most once per period).
-    `grab()` returns a `drivers.camera.CapturedFrame` or None (no new frame yet)."""
+    pose_fn: () -> (x, z, phi) (m, m, rad) of the simulated robot, or None while it is not
+    known yet (no frame then); clock: () -> s (the loop's clock: frames are stamped with
+    it); period: s between frames on that clock (frames are rendered on demand, at most
+    once per period). `grab()` returns a `drivers.camera.CapturedFrame` or None (no new
+    frame yet); it raises `DriverError` when `pose_fn` fails or returns a non-finite pose
+    (the bearing source reports ``camera_error``, the loop holds)."""
 
     def __init__(self, renderer: Renderer, pose_fn, *, rng: np.random.Generator | None = None,
-                 clock=time.monotonic, period: float = 0.05):
-        if not period > 0:
-            raise ValueError("rendered camera period must be > 0 s")
+                 clock=time.monotonic, period: float = 0.1):
+        if not (math.isfinite(period) and period > 0):
+            raise ValueError("rendered camera period must be a finite number > 0 s")
         self.renderer = renderer
         self.pose_fn = pose_fn
         self.rng = rng
@@ -440,13 +463,24 @@ class RenderedCamera:
         self._seq = 0
 
     def grab(self):
+        from drivers.base import DriverError
         from drivers.camera import CapturedFrame
 
         now = float(self.clock())
         if now < self._next:
             return None
+        try:
+            pose = self.pose_fn()
+        except Exception as exc:  # noqa: BLE001 - a broken pose feed is a broken camera
+            raise DriverError(f"rendered camera: pose source failed: "
+                              f"{type(exc).__name__}: {exc}") from exc
+        if pose is None:
+            return None
+        try:
+            frame = self.renderer.render(pose, self.rng)
+        except (TypeError, ValueError) as exc:
+            raise DriverError(f"rendered camera: cannot render pose {pose!r}: {exc}") from exc
         self._next = now + self.period
-        frame = self.renderer.render(self.pose_fn(), self.rng)
         self._seq += 1
         return CapturedFrame(image=frame.image, stamp=now, seq=self._seq)
 
@@ -479,6 +513,76 @@ class SceneConfig(BaseModel):
                                   resolution=resolution)
 
 
+def teach_rendered(renderer: Renderer, frontend, rng: np.random.Generator | None = None,
+                   frames: int = 3, pose=(0.0, 0.0, 0.0)):
+    """Teach by showing in the simulator: `frames` rendered frames at `pose` (the target,
+    default the origin) -> `Frontend.teach` -> a `TargetView`."""
+    return frontend.teach([renderer.render(pose, rng).image for _ in range(int(frames))])
+
+
+@dataclass
+class RenderedSource:
+    """A rendered camera wired to the vision front end (see `make_rendered_source`).
+
+    source:   the loop's `BearingSource` (`VisionBearingSource` over `camera`).
+    target:   the `TargetView` in use; `target_frame` is its `BearingFrame` (the loop's
+              view 3).
+    camera:   the `RenderedCamera` (its `period`, `pose_fn`).
+    renderer: the `Renderer` (its `world`, `world_points` for ground truth)."""
+
+    source: object
+    target: object
+    camera: RenderedCamera
+    renderer: Renderer
+
+    @property
+    def target_frame(self):
+        return self.source.target_frame
+
+
+def make_rendered_source(cfg, pose_fn, *, clock, seed=0, target=None,
+                         scene: SceneConfig | None = None, camera: CameraConfig | None = None,
+                         render: RenderConfig | None = None, frontend=None,
+                         frame_period: float | None = None) -> RenderedSource:
+    """The rendered camera of `tt1d hil --camera rendered` and of `build_rendered_loop`.
+
+    cfg:      a validated `firmware_py.config.Tt1dConfig` (or None): its sections
+              ``camera``, ``vision``, ``render``, ``scene`` are used unless overridden by
+              the keyword arguments of the same meaning (`frontend` = ``vision``).
+    pose_fn:  () -> (x, z, phi) true pose (m, m, rad) or None while unknown.
+    clock:    the loop's clock (an object with ``now()``, e.g. `firmware_py.clock`); frames
+              are stamped with it and rendered at most every `frame_period` s on it
+              (default 1 / ``render.frame_rate_hz``).
+    seed:     an int or `numpy.random.SeedSequence`: seeds the sensor effects (and the
+              teach frames).
+    target:   a `TargetView` (e.g. `TargetView.load(path, CameraModel(cfg.camera))` of a
+              file written by `tt1d teach --camera rendered`); None: taught here at the
+              origin from 3 rendered frames (teach by showing).
+    Raises `TargetViewError` for a target taught with another calibration or detector."""
+    from firmware_py.vision.frontend import Frontend, VisionBearingSource
+
+    def section(value, name, default):
+        if value is not None:
+            return value
+        got = getattr(cfg, name, None) if cfg is not None else None
+        return got if got is not None else default
+
+    cam_cfg = section(camera, "camera", CameraConfig())
+    render_cfg = section(render, "render", RenderConfig())
+    scene_cfg = section(scene, "scene", SceneConfig())
+    front_cfg = section(frontend, "vision", None)
+    cam = CameraModel(cam_cfg)
+    renderer = Renderer(scene_cfg.build(render_cfg.texture_resolution), cam, render_cfg)
+    rng = np.random.default_rng(seed)
+    front = Frontend(cam, None, front_cfg)
+    if target is None:
+        target = teach_rendered(renderer, front, rng)
+    front.set_target(target)
+    period = 1.0 / render_cfg.frame_rate_hz if frame_period is None else float(frame_period)
+    grabber = RenderedCamera(renderer, pose_fn, rng=rng, clock=clock.now, period=period)
+    return RenderedSource(VisionBearingSource(grabber, front), target, grabber, renderer)
+
+
 @dataclass
 class RenderedHil:
     """A firmware loop whose bearings come from rendered images (see `build_rendered_loop`)."""
@@ -493,41 +597,39 @@ class RenderedHil:
 
 def build_rendered_loop(cfg, initial_pose, *, clock, scene: SceneConfig | None = None,
                         camera: CameraConfig | None = None, render: RenderConfig | None = None,
-                        frontend=None, target=None, frame_period: float = 0.1,
-                        seed: int = 0, grabber=None) -> RenderedHil:
+                        frontend=None, target=None, frame_period: float | None = None,
+                        seed: int = 0, grabber=None, record=None) -> RenderedHil:
     """The full image path in the simulator: plant -> rendered image -> front end ->
-    triplets -> tensor -> controller -> supervisor -> FakeBase driving the plant.
+    triplets -> estimator -> controller -> supervisor -> FakeBase driving the plant.
 
     cfg: a validated `firmware_py.config.Tt1dConfig` (robot, controller, estimation, loop,
-    supervisor and the sim transport's plant / arm_polls are used); initial_pose (x m,
+    supervisor, the sim transport's plant / arm_polls, and the vision sections camera,
+    vision, render, scene unless overridden by the keyword arguments); initial_pose (x m,
     z m, phi rad). Without `target`, the target is taught at the origin from 3 rendered
-    frames (teach by showing). `grabber` replaces the rendered camera (bad-camera tests)."""
+    frames (teach by showing). `frame_period` (s, default 1 / render.frame_rate_hz) is the
+    camera period on `clock`. `grabber` replaces the rendered camera (bad-camera tests);
+    `record`: an optional `firmware_py.records.RunRecord` for the loop."""
     from drivers.fakes import FakeBase
     from firmware_py.control import HomingController
     from firmware_py.loop import FirmwareLoop, make_estimator
     from firmware_py.supervisor import Supervisor
-    from firmware_py.vision.frontend import Frontend, VisionBearingSource
     from hil_sim.plant import Unicycle
 
-    cam = CameraModel(camera)
-    renderer = Renderer((scene or SceneConfig()).build(), cam, render)
     render_ss, est_ss = np.random.SeedSequence(int(seed)).spawn(2)
-    rng = np.random.default_rng(render_ss)
-    front = Frontend(cam, None, frontend)
-    if target is None:
-        target = front.teach([renderer.render((0.0, 0.0, 0.0), rng).image for _ in range(3)])
-    front.set_target(target)
     t = cfg.transport
     plant = Unicycle(tuple(float(p) for p in initial_pose), getattr(t, "plant", None))
+    rendered = make_rendered_source(cfg, lambda: plant.pose, clock=clock, seed=render_ss,
+                                    target=target, scene=scene, camera=camera, render=render,
+                                    frontend=frontend, frame_period=frame_period)
+    source = rendered.source
+    if grabber is not None:
+        source = type(source)(grabber, source.frontend)
     base = FakeBase(arm_polls=getattr(t, "arm_polls", 3), plant=plant)
-    cam_src = grabber or RenderedCamera(renderer, lambda: plant.pose, rng=rng, clock=clock.now,
-                                        period=frame_period)
-    source = VisionBearingSource(cam_src, front)
     phi1 = float(initial_pose[2]) if cfg.controller.phi1_mode == "known" else None
     loop = FirmwareLoop(
         config=cfg.loop,
         supervisor=Supervisor(cfg.robot, cfg.supervisor, max_frame_age=cfg.loop.max_frame_age),
         controller=HomingController(cfg.controller, phi1=phi1), driver=base, source=source,
-        target=front.target_frame, clock=clock,
+        target=source.target_frame, clock=clock, record=record,
         estimator=make_estimator(cfg.estimation, np.random.default_rng(est_ss)))
-    return RenderedHil(loop, plant, base, source, renderer, target)
+    return RenderedHil(loop, plant, base, source, rendered.renderer, rendered.target)

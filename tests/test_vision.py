@@ -181,7 +181,7 @@ def test_corrupt_target_files(scene, tmp_path):
 # ----------------------------------------------------------------------------- front end
 
 
-def test_bearings_match_ground_truth(scene):
+def test_bearings_match_ground_truth(scene, capsys):
     """Acceptance: RMS bearing error <= 0.3 deg at the default resolution (640x480) over
     the correct matches of several views; wrong matches are counted."""
     front = _frontend(scene)
@@ -197,11 +197,48 @@ def test_bearings_match_ground_truth(scene):
         n_all += err.size
     e = np.concatenate(errs)
     rms = float(np.sqrt(np.mean(e ** 2)))
-    print(f"bearing RMS {rms:.3f} deg over {e.size} correct matches; "
-          f"{n_wrong}/{n_all} wrong matches")
+    with capsys.disabled():
+        print(f"\nbearing RMS {rms:.3f} deg over {e.size} correct matches; "
+              f"{n_wrong}/{n_all} wrong matches")
     assert e.size >= 200
     assert rms <= 0.3
     assert n_wrong / n_all < 0.35
+
+
+@pytest.mark.parametrize("pose", [(0.006, -0.004, 0.0), (-0.01, 0.02, math.pi / 2),
+                                  (0.02, 0.01, math.pi), (0.0, -0.03, -2.4)])
+def test_target_refinement_removes_pixel_quantisation(scene, pose):
+    """Near the target (where homing ends) ORB keypoints sit on the pixel grid: unrefined,
+    the bearings are quantised (~0.2 deg RMS once the heading differs; at the same heading
+    they stick to the target's pixels). LK against the exposure-matched, rotated target
+    image gets them well below that."""
+    img = scene["renderer"].render(pose, np.random.default_rng(4)).image
+    rms = {}
+    for refine in (True, False):
+        front = _frontend(scene, target_refine=refine)
+        res = front.process(img, stamp=1.0)
+        assert res.ok, res.reason
+        err, wrong = match_errors(scene, pose, res.frame)
+        rms[refine] = float(np.sqrt(np.mean(err[~wrong] ** 2)))
+        if refine:
+            assert res.counts["refined"] >= 0.8 * res.counts["accepted"]
+            assert wrong.mean() < 0.1
+    assert rms[True] <= 0.1
+    assert rms[True] <= 0.6 * rms[False]
+
+
+def test_far_views_are_not_refined(scene):
+    """The frame gate: a view 1.7 m away no longer looks like the target (LK residual),
+    so its features keep their detected positions (consistent across the far views of
+    bootstrap); without the gate they would be refined."""
+    pose = (1.2, 0.8, 2.0)
+    img = scene["renderer"].render(pose, np.random.default_rng(6)).image
+    gated = _frontend(scene).process(img, 1.0)
+    plain = _frontend(scene, target_refine=False).process(img, 1.0)
+    ungated = _frontend(scene, target_refine_max_error=0.0).process(img, 1.0)
+    assert gated.counts["refined"] == 0 and ungated.counts["refined"] > 0
+    np.testing.assert_array_equal(gated.frame.bearings, plain.frame.bearings)
+    assert not np.array_equal(ungated.frame.bearings, plain.frame.bearings)
 
 
 def test_frame_ids_are_target_indices_and_join(scene):

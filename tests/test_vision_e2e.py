@@ -65,7 +65,8 @@ def test_images_to_tensor(taught, c1, capsys):
               for c in (c1, c2, (0.0, 0.0, 0.0))]
         ref.append(tensor_angle_deg(estimate_tensor(*th, rng=g).tensor, t_true))
     with capsys.disabled():
-        print(f"\n{c1}: {len(tri)} triplets, {int((~good).sum())} wrong, bearing RMS "
+        print(f"\n{c1}: {len(tri)} triplets, {int((~good).sum())} wrong, "
+              f"{est.n_inliers} inliers, bearing RMS "
               f"{np.degrees(sigma):.3f} deg, tensor angle {angle:.2f} deg (same points, "
               f"synthetic noise: median {np.median(ref):.2f}, max {max(ref):.2f} deg)")
     assert angle <= max(2.0 * max(ref), 3.0)

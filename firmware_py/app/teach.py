@@ -8,8 +8,9 @@ of `hil_sim.render` at the origin), keeps the features that are stable across th
 (`Frontend.teach`) and writes the target view file (`firmware_py.vision.target_view`).
 
 The YAML file is validated whole by `firmware_py.config.load_config`; teaching uses
-its sections ``camera`` (`CameraConfig`), ``vision`` (`FrontendConfig`), ``capture`` (`CaptureConfig`),
-``render`` (`RenderConfig`) and ``scene`` (`SceneConfig`) for ``--camera rendered``.
+its sections ``camera`` (`CameraConfig`), ``vision`` (`FrontendConfig`), ``capture``
+(`CaptureConfig`), ``render`` (`RenderConfig`) and ``scene`` (`SceneConfig`) for
+``--camera rendered``.
 Exit codes: 0 taught, 1 teaching failed (camera, too few stable features), 2 bad usage
 or configuration.
 """
@@ -71,7 +72,8 @@ def teach(sections: dict, *, frames: int = 8, rendered: bool = False,
     if rendered:
         from hil_sim.render import Renderer
 
-        renderer = Renderer(sections["scene"].build(), camera, sections["render"])
+        renderer = Renderer(sections["scene"].build(sections["render"].texture_resolution),
+                            camera, sections["render"])
         rng = np.random.default_rng(seed)
         images = [renderer.render((0.0, 0.0, 0.0), rng).image for _ in range(frames)]
     else:

@@ -10,7 +10,10 @@ Per frame (`Frontend.process`):
    frames are also matched against the initial view, and a feature is kept only if the
    current<->initial match agrees with both target matches (a triplet "matched in all
    three");
-5. optionally, between full detections, Lucas-Kanade tracking carries the accepted
+5. the accepted features' positions are refined to sub-pixel against the taught target
+   image (exposure-matched, rotated by the heading change; Lucas-Kanade), which removes
+   the pixel quantisation of the keypoints (`target_refine`);
+6. optionally, between full detections, Lucas-Kanade tracking carries the accepted
    features from the previous frame (forward-backward checked), re-detecting every
    `lk_redetect_every` frames or when too few survive.
 
@@ -24,6 +27,7 @@ as a `drivers.base.BearingSource`.
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -36,6 +40,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from drivers.base import BearingFrame, BearingSource, DriverError
 from firmware_py.vision.camera_model import CameraModel
 from firmware_py.vision.target_view import TargetView, TargetViewError
+
+log = logging.getLogger("tt1d.vision")
 
 
 class FrontendConfig(BaseModel):
@@ -52,6 +58,20 @@ class FrontendConfig(BaseModel):
                      for binary descriptors, L2 for SIFT; 0: no limit).
     subpixel:        refine keypoint positions with cv2.cornerSubPix (window half-size
                      `subpixel_window` px, at most `subpixel_max_shift` px of movement).
+    target_refine:   refine every accepted feature's position against the taught target
+                     image: the target image is rotated by the heading change seen in the
+                     matches (omni: about the centre; panorama: a column shift) and
+                     Lucas-Kanade (window `target_refine_window` px, `target_refine_levels`
+                     pyramid levels) aligns the target patch with the current image, from
+                     the detected position, after matching the target's exposure to the
+                     image's (grey mean and standard deviation in the usable ring).
+                     Only frames whose median LK residual (mean absolute grey difference
+                     over the window) is <= `target_refine_max_error` are refined (the view
+                     still looks like the target's: near it; 0: every frame). A point is
+                     refined when its forward-backward error is <= `target_refine_max_fb`
+                     px and it moved <= `target_refine_max_shift` px; else it keeps its
+                     detected position. Removes the pixel quantisation
+                     of FAST / ORB keypoints (docs/vision.md, "Sub-pixel refinement").
     check_initial:   also match the current image against the initial view; with
                      `initial_policy` ``agree`` a feature needs the current<->initial
                      match to agree with both target matches, with ``no_contradiction``
@@ -81,6 +101,12 @@ class FrontendConfig(BaseModel):
     subpixel: bool = False
     subpixel_window: int = Field(3, ge=1, le=15)
     subpixel_max_shift: float = Field(1.5, gt=0.0)
+    target_refine: bool = True
+    target_refine_window: int = Field(11, ge=5, le=51)
+    target_refine_levels: int = Field(0, ge=0, le=4)
+    target_refine_max_fb: float = Field(0.2, gt=0.0)
+    target_refine_max_shift: float = Field(2.0, gt=0.0)
+    target_refine_max_error: float = Field(5.0, ge=0.0)
     check_initial: bool = True
     initial_policy: Literal["agree", "no_contradiction"] = "no_contradiction"
     min_features: int = Field(20, ge=1)
@@ -188,6 +214,8 @@ class Frontend:
         self._timer = timer
         self.target: TargetView | None = None
         self._target_frame: BearingFrame | None = None
+        self._target_stats: tuple[float, float] | None = None
+        self._ring_stats = None      # (image, mean, std) of the last checked image
         if target is not None:
             self.set_target(target)
         self.reset()
@@ -201,6 +229,7 @@ class Frontend:
                                   f"detector, the front end uses {self.config.detector!r}")
         self.target = target
         self._target_frame = target.frame()
+        self._target_stats = None
         self.reset()
 
     @property
@@ -242,20 +271,22 @@ class Frontend:
         if img.shape != (h, w):
             raise BadImageError("bad_image", f"image is {img.shape[1]}x{img.shape[0]} px, the "
                                              f"camera calibration is {w}x{h}")
-        ring = img[self.camera.mask() > 0]
-        mean = float(ring.mean())
+        img = np.ascontiguousarray(img)
+        mean, std = ring_stats(img, self.camera.mask())
+        self._ring_stats = (img, mean, std)
         if mean < self.config.black_level:
             raise BadImageError("black_image", f"image is black (mean grey {mean:.1f} < "
                                                f"{self.config.black_level})")
-        std = float(ring.std())
         if std < self.config.min_contrast:
             raise BadImageError("flat_image", f"image has no contrast (grey std {std:.1f} < "
                                               f"{self.config.min_contrast})")
-        return np.ascontiguousarray(img)
+        return img
 
     def extract(self, image, *, refine: bool | None = None) -> FeatureSet:
         """Detect and describe features of a checked grey image inside the usable ring."""
-        img = self.check_image(image)
+        return self._extract_checked(self.check_image(image), refine)
+
+    def _extract_checked(self, img: np.ndarray, refine: bool | None = None) -> FeatureSet:
         c = self.config
         kps, desc = self._detector.detectAndCompute(img, self.camera.mask())
         if desc is None or len(kps) == 0:
@@ -289,6 +320,75 @@ class Frontend:
         bad = ~np.isfinite(moved) | (moved > c.subpixel_max_shift) | ~self.camera.usable(new)
         new[bad] = uv[bad]
         return new
+
+    def refine_to_target(self, img: np.ndarray, ids: np.ndarray,
+                         uv: np.ndarray) -> tuple[np.ndarray, int]:
+        """Sub-pixel positions of target features `ids` in the checked grey image `img`,
+        starting from their detected positions `uv` (n, 2): Lucas-Kanade from the taught
+        target image, rotated by the heading change of the matches (see `FrontendConfig`
+        `target_refine`). Returns (uv', number refined); unrefined points keep `uv`."""
+        c, tgt = self.config, self.target
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        if tgt is None or uv.shape[0] == 0 or tgt.image.shape != img.shape:
+            return uv, 0
+        pt = tgt.uv[ids]
+        cam = self.camera.config
+        if cam.mode == "omni":
+            u0, v0 = cam.centre
+            da = (np.arctan2(uv[:, 1] - v0, uv[:, 0] - u0)
+                  - np.arctan2(pt[:, 1] - v0, pt[:, 0] - u0))
+            a = _circular_median(da)
+            ca, sa = math.cos(a), math.sin(a)
+            M = np.array([[ca, -sa, u0 - ca * u0 + sa * v0],
+                          [sa, ca, v0 - sa * u0 - ca * v0]])
+            border = cv2.BORDER_CONSTANT
+        else:
+            w = img.shape[1]
+            du = uv[:, 0] - pt[:, 0]
+            shift = w / (2 * math.pi) * _circular_median(du * (2 * math.pi / w))
+            M = np.array([[1.0, 0.0, shift], [0.0, 1.0, 0.0]])
+            border = cv2.BORDER_WRAP
+        # photometric normalisation: exposure (gain, offset) of the target -> this image
+        if self._target_stats is None:
+            self._target_stats = ring_stats(tgt.image, self.camera.mask())
+        mt, st_ = self._target_stats
+        cached = self._ring_stats
+        if cached is not None and cached[0] is img:
+            mc, sc = cached[1], cached[2]
+        else:
+            mc, sc = ring_stats(img, self.camera.mask())
+        gain = sc / st_ if st_ > 0 else 1.0
+        lut = np.clip(np.rint((np.arange(256) - mt) * gain + mc), 0, 255).astype(np.uint8)
+        warped = cv2.warpAffine(cv2.LUT(tgt.image, lut), M, (img.shape[1], img.shape[0]),
+                                flags=cv2.INTER_LINEAR, borderMode=border)
+        p0 = (pt @ M[:, :2].T + M[:, 2]).astype(np.float32).reshape(-1, 1, 2)
+        guess = uv.astype(np.float32).reshape(-1, 1, 2).copy()
+        lk = dict(winSize=(c.target_refine_window, c.target_refine_window),
+                  maxLevel=c.target_refine_levels,
+                  criteria=(cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 20, 0.01))
+        p1, st, lk_err = cv2.calcOpticalFlowPyrLK(warped, img, p0, guess,
+                                                  flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+        if p1 is None:
+            return uv, 0
+        st = st.ravel() == 1
+        if c.target_refine_max_error > 0:
+            # the whole frame or nothing: refine only a view that still looks like the
+            # target (far away the patches change scale; a per-feature mix of refined and
+            # detected positions is inconsistent between views)
+            tracked = lk_err.ravel()[st]
+            if tracked.size == 0 or float(np.median(tracked)) > c.target_refine_max_error:
+                return uv, 0
+        pb, stb, _ = cv2.calcOpticalFlowPyrLK(img, warped, p1, p0.copy(),
+                                              flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+        new = p1.reshape(-1, 2).astype(np.float64)
+        fb = np.hypot(*(pb.reshape(-1, 2) - p0.reshape(-1, 2)).T)
+        moved = np.hypot(*(new - uv).T)
+        ok = st & (stb.ravel() == 1) & (fb <= c.target_refine_max_fb)
+        ok &= np.isfinite(moved) & (moved <= c.target_refine_max_shift)
+        ok &= self.camera.usable(new)
+        out = uv.copy()
+        out[ok] = new[ok]
+        return out, int(np.count_nonzero(ok))
 
     def match(self, query: np.ndarray, train: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ratio-test (+ mutual) matches between descriptor sets: (query_idx, train_idx)."""
@@ -346,7 +446,7 @@ class Frontend:
 
     def _detect(self, img, stamp, seq, t0) -> FrontendResult:
         c = self.config
-        feats = self.extract(img, refine=False)
+        feats = self._extract_checked(img, refine=False)
         t1 = self._timer()
         counts = {"keypoints": len(feats)}
         if len(feats) < c.min_features:
@@ -386,6 +486,9 @@ class Frontend:
                               f"(< {c.min_matches})", stamp, seq, counts,
                               {"extract": (t1 - t0) * 1e3, "match": (t2 - t1) * 1e3})
         uv = self.refine(img, feats.uv[cur]) if c.subpixel else feats.uv[cur]
+        if c.target_refine:
+            uv, n_refined = self.refine_to_target(img, ids, uv)
+            counts["refined"] = n_refined
         frame = BearingFrame.create(ids, self.camera.bearings(uv), stamp=stamp, seq=seq)
         if became_initial:
             self._initial = feats.subset(cur)
@@ -475,6 +578,21 @@ class Frontend:
                        "max_jitter_px": float(max_jitter_px)})
 
 
+def ring_stats(img: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+    """Grey mean and standard deviation of a uint8 image inside a uint8 mask."""
+    m, sd = cv2.meanStdDev(img, mask=mask)
+    return float(m[0][0]), float(sd[0][0])
+
+
+def _circular_median(angles: np.ndarray) -> float:
+    """A robust central angle (rad): the median of the angles unwrapped about their
+    circular mean."""
+    a = np.asarray(angles, dtype=float)
+    m = math.atan2(float(np.sin(a).mean()), float(np.cos(a).mean()))
+    d = np.mod(a - m + math.pi, 2 * math.pi) - math.pi
+    return m + float(np.median(d))
+
+
 def _empty_features(detector: str) -> FeatureSet:
     d = np.zeros((0, 32), np.uint8) if binary_descriptors(detector) else np.zeros((0, 128),
                                                                                   np.float32)
@@ -504,6 +622,7 @@ class VisionBearingSource(BearingSource):
         self.status = "waiting"
         self.reason = "no image yet"
         self.last_result: FrontendResult | None = None
+        self.status_counts: dict[str, int] = {}
 
     @property
     def target_frame(self) -> BearingFrame:
@@ -517,21 +636,32 @@ class VisionBearingSource(BearingSource):
         """Start a new run: the next usable image becomes the initial view."""
         self.frontend.reset()
 
+    def _set(self, status: str, reason: str) -> None:
+        """Record what this poll saw; log every change of status (warning for a bad one,
+        with the reason, so that a hold caused by the camera says why)."""
+        self.status_counts[status] = self.status_counts.get(status, 0) + 1
+        if status != self.status:
+            if status == "ok":
+                log.info("camera: images usable (was %s)", self.status)
+            else:
+                log.warning("camera: %s: %s", status, reason)
+        self.status, self.reason = status, reason
+
     def poll(self) -> BearingFrame | None:
         try:
             captured = self.grabber.grab()
         except DriverError as exc:
-            self.status, self.reason = "camera_error", str(exc)
+            self._set("camera_error", str(exc))
             return None
         if captured is None:
             return None
         stamp = float(getattr(captured, "stamp", math.nan))
         if not math.isfinite(stamp):
-            self.status, self.reason = "bad_image", "captured frame has no finite stamp"
+            self._set("bad_image", "captured frame has no finite stamp")
             return None
         res = self.frontend.process(captured.image, stamp, int(getattr(captured, "seq", 0)))
         self.last_result = res
-        self.status, self.reason = res.status, res.reason
+        self._set(res.status, res.reason)
         return res.frame
 
     def close(self) -> None:
