@@ -97,6 +97,10 @@ class ControllerConfig(BaseModel):
     align_gain: float = Field(1.0, gt=0.0)
     """w = -align_gain * target bearing, 1/s."""
     align_tolerance_deg: float = Field(0.02, gt=0.0)
+    """Align ends when |target bearing| < this, deg, or when the bearing changes sign
+    between two cycles (estimates from bearings jitter by 0.1-0.5 deg: without the sign
+    test a HIL run once sat out the whole align_timeout). The position law removes what is
+    left (its outputs are the target's position)."""
     align_timeout: float = Field(60.0, gt=0.0)
     """Align gives up (proceeds to position) after this long, s."""
     heading_rate_max: float = Field(0.4, gt=0.0)
@@ -183,6 +187,7 @@ class HomingController:
         self._t_switch: float | None = None
         self._done = False
         self._last_t: float | None = None
+        self._beta_prev: float | None = None    # target bearing of the last align cycle, rad
         self._boot_last: tuple | None = None    # (unit tensor (8,), v, w, t) of the last bootstrap cycle
 
     @property
@@ -408,7 +413,10 @@ class HomingController:
         tx, tz = self._target_xz(T)
         beta = math.atan2(tx, tz)
         diag = {"target_bearing": beta, "phi1": self._phi1 or 0.0, "normaliser": nrm}
-        if abs(beta) < math.radians(c.align_tolerance_deg) or t - self._t_phase > c.align_timeout:
+        crossed = self._beta_prev is not None and beta * self._beta_prev < 0.0
+        self._beta_prev = beta
+        if (abs(beta) < math.radians(c.align_tolerance_deg) or crossed
+                or t - self._t_phase > c.align_timeout):
             self._start_position(t, None, T)
             return self._position(t, T, nrm)
         return self._out(0.0, -_clip(c.align_gain * beta, c.heading_rate_max), "align", diag)

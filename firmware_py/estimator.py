@@ -77,6 +77,21 @@ def _circular_median(angles: list[float]) -> float:
     return float(a[int(np.argmin(dev))])
 
 
+def _warm_up() -> None:
+    """Run the resection once on a synthetic scene: the first call of numpy's batched
+    linear algebra costs about 30 ms, which would otherwise land in the control cycle
+    that ends the baseline stage. Uses its own rng (the estimator's stream is untouched)."""
+    ang = np.linspace(-3.0, 3.0, 12)
+    pts = np.stack([3.0 * np.sin(ang), 3.0 * np.cos(ang)], axis=1)
+    th = np.arctan2(pts[:, 0] - 0.1, pts[:, 1] + 0.5)
+    frames = [Keyframe(th, th, th), Keyframe(th, th, th)]
+    try:
+        resect(th, pts, rng=np.random.default_rng(0))
+        refine_initial_view((-0.6, -0.8, 0.1), frames, iterations=1)
+    except TensorError:
+        pass
+
+
 class OnlineEstimator:
     """Callable (theta1, theta2, theta3) -> TensorEstimate; see the module docstring.
     Raises `TensorError` on bad bearings or when no estimate can be made (the loop holds)."""
@@ -86,6 +101,8 @@ class OnlineEstimator:
         self.config = config or EstimationConfig()
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.reset()
+        _warm_up()
+
 
     def reset(self) -> None:
         """Back to the baseline stage (a new run, a new initial view)."""
@@ -149,8 +166,10 @@ class OnlineEstimator:
         if any(math.dist(pos, k[0]) < c.keyframe_spacing for k in self.keyframes) or \
                 math.dist(pos, start) < c.keyframe_spacing:
             return False
-        m = r.inliers
-        self.keyframes.append((pos, Keyframe(th[0][m], th[1][m], th[2][m])))
+        idx = np.flatnonzero(r.inliers)
+        if idx.size > c.keyframe_points:           # evenly spread subset: bounded cost
+            idx = idx[np.linspace(0, idx.size - 1, c.keyframe_points).astype(int)]
+        self.keyframes.append((pos, Keyframe(th[0][idx], th[1][idx], th[2][idx])))
         del self.keyframes[:-c.keyframes]
         if len(self.keyframes) >= 2:
             self.pose1, _ = refine_initial_view(self.pose1, [k[1] for k in self.keyframes],

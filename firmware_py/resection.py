@@ -224,28 +224,40 @@ class Keyframe:
 
 def _keyframe_errors(pose1, frames, min_parallax_deg: float) -> np.ndarray:
     """Angular errors (rad) of every keyframe's bearings after a least-squares resection
-    against the points triangulated with pose1 (no RANSAC: the frames hold inliers)."""
-    out = []
-    for f in frames:
-        pts, ok = triangulate(f.theta1, f.theta3, pose1, min_parallax_deg)
-        if np.count_nonzero(ok) < 5:
-            out.append(np.full(f.theta2.size, 0.1))
-            continue
-        P, T2 = pts[ok], f.theta2[ok]
-        A = _rows(P, T2)
-        w = np.ones(len(P))
-        q = None
-        for _ in range(3):
-            q = _signed(_constrained(A, w), P, T2)
-            px, pz = _camera_points(q[None, :], P)
-            w = 1.0 / np.maximum(px[0] ** 2 + pz[0] ** 2, 1e-12)
-        e = np.full(f.theta2.size, 0.1)           # unusable rays: a fixed penalty
-        e[ok] = _errors(q[None, :], P, T2)[0]
-        out.append(e)
-    return np.concatenate(out) if out else np.zeros(0)
+    against the points triangulated with pose1 (no RANSAC: the frames hold inliers). All
+    keyframes at once: per-keyframe normal matrices accumulated by index, batched solves."""
+    if not frames:
+        return np.zeros(0)
+    th1, th2, th3 = (np.concatenate([getattr(f, n) for f in frames])
+                     for n in ("theta1", "theta2", "theta3"))
+    kid = np.concatenate([np.full(f.theta2.size, i) for i, f in enumerate(frames)])
+    k = len(frames)
+    pts, ok = triangulate(th1, th3, pose1, min_parallax_deg)
+    P = np.where(ok[:, None], pts, 0.0)
+    A = _rows(P, th2)
+    usable = np.bincount(kid[ok], minlength=k) >= 5
+    w = ok.astype(float)
+    sn, cs = np.sin(th2), np.cos(th2)
+    for _ in range(2):
+        N = np.zeros((k, 4, 4))
+        np.add.at(N, kid, w[:, None, None] * A[:, :, None] * A[:, None, :])
+        N[:, 2:, 2:] += 1e-12 * np.eye(2)
+        G = np.linalg.solve(N[:, 2:, 2:], np.transpose(N[:, :2, 2:], (0, 2, 1)))
+        S = N[:, :2, :2] - N[:, :2, 2:] @ G
+        _, vecs = np.linalg.eigh(0.5 * (S + np.transpose(S, (0, 2, 1))))
+        r = vecs[:, :, 0]
+        q = np.concatenate([r, -(G @ r[:, :, None])[:, :, 0]], axis=1)[kid]   # per point
+        px = q[:, 1] * P[:, 0] + q[:, 0] * P[:, 1] + q[:, 2]
+        pz = -q[:, 0] * P[:, 0] + q[:, 1] * P[:, 1] + q[:, 3]
+        front = np.bincount(kid, weights=np.sign(sn * px + cs * pz) * ok, minlength=k)
+        flip = np.where(front < 0, -1.0, 1.0)[kid]                      # cheirality
+        px, pz = px * flip, pz * flip
+        w = ok / np.maximum(px * px + pz * pz, 1e-12)
+    e = wrap_array(th2 - np.arctan2(px, pz))
+    return np.where(ok & usable[kid], e, 0.1)   # unusable rays / keyframes: a fixed penalty
 
 
-def refine_initial_view(pose1, frames, *, iterations: int = 5,
+def refine_initial_view(pose1, frames, *, iterations: int = 3,
                         min_parallax_deg: float = 2.0) -> tuple[tuple[float, float, float], float]:
     """Refine the initial view's geometry (phi1 and the direction of its centre, |t1| = 1
     fixed) so that the current views of several keyframes resect with the least angular

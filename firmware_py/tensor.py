@@ -196,6 +196,9 @@ class EstimationConfig(BaseModel):
     keyframes: int = Field(6, ge=0, le=50)
     """Resection frames kept (spread along the path) to refine the initial view's geometry
     after the baseline stage; 0 or 1: no refinement."""
+    keyframe_points: int = Field(30, ge=5, le=1000)
+    """Inliers kept per keyframe (evenly picked): the refinement's cost is about
+    keyframes x keyframe_points (a few ms at 6 x 30)."""
     keyframe_spacing: float = Field(0.1, gt=0.0)
     """A frame becomes a keyframe this far (units of the initial distance) from the initial
     view and every kept keyframe."""

@@ -167,3 +167,20 @@ def test_bootstrap_gives_up_with_a_zero_command():
     for k in range(30):
         out = ctl.step(k * 0.1, _est(C1, C1, trustworthy=False))
     assert out.phase == "bootstrap" and not out.valid and out.v == 0.0 and out.w == 0.0
+
+
+def test_align_ends_when_a_jittering_target_bearing_changes_sign():
+    """Estimates from bearings jitter by tenths of a degree: align must not wait for
+    |beta| < 0.02 deg (it once sat out the whole align_timeout in a HIL run)."""
+    c1 = (-0.55, -1.35, math.radians(-35.0))
+    ctl = HomingController(ControllerConfig(), phi1=c1[2])
+    toward = math.atan2(c1[0], -c1[1])          # heading that faces the target
+    phases = []
+    for k in range(200):
+        jitter = math.radians(0.3) * (1 if k % 2 else -1)
+        pose = (c1[0], c1[1], toward + jitter)  # already aligned, up to the jitter
+        out = ctl.step(0.1 * k, TensorEstimate.from_metric(metric_tensor(c1, pose)))
+        phases.append(out.phase)
+        if out.phase == "position":
+            break
+    assert phases[-1] == "position" and len(phases) <= 3

@@ -57,7 +57,8 @@ def test_resection_is_what_makes_the_room_scale_work():
     off = run(rad((0.8, -1.1, 25.0)), ControllerConfig(**ROOM), room_sim(), seed=2,
               record=False, estimation=EstimationConfig(resection=False))
     assert on.success and on.position_error_m <= 0.03
-    assert not off.success and off.position_error_m > 3 * on.position_error_m
+    # without resection: outside the 3 cm goal (6.5 cm here), many times the error
+    assert off.position_error_m > 0.03 and off.position_error_m > 3 * on.position_error_m
 
 
 def test_bootstrap_lasts_until_the_estimator_has_a_baseline():
