@@ -16,7 +16,18 @@ the path; each bearing frame triggers ``driver.poll`` + ``driver.send_velocity``
 
 Commands carry a unique velocity per frame, so each pair on the bus is matched to its
 frame. All times are ``time.time()`` of one machine (both processes). Goal: p99 latency
-<= 5 ms. Usage: ``python bench/can_path.py [--seconds 10] [--rate 50] [--json]``.
+<= 5 ms.
+
+Then (LOOP LEVEL, unless ``--driver-only``) the same with the runtime's
+`firmware_py.loop.FirmwareLoop` at ``--rate`` Hz in between (estimate -> controller ->
+supervisor -> driver, the real estimator on the node's bearing frames, the target view
+the node measures): for every cycle that consumed a new frame, frame picked up at the
+cycle start -> both Set_Input_Vel of that cycle on the bus / at the node. Frames and
+cycles are not synchronised, so the wait for the next cycle (up to one period) is not
+in these figures; like ``cycle_to_wire`` of bench/mavlink_path.py. Commands are matched
+to cycles by their order per axis (TCP keeps it; every Set_Input_Vel the driver sends
+is logged). Usage: ``python bench/can_path.py [--seconds 10] [--rate 50] [--json]
+[--driver-only]``.
 """
 
 from __future__ import annotations
@@ -26,6 +37,7 @@ import csv
 import json
 import os
 import select
+import shutil
 import signal
 import subprocess
 import sys
@@ -128,6 +140,7 @@ def run(seconds: float, rate: float, landmarks: int) -> dict:
             if key in sent:
                 idx, _ = sent[key]
                 rx.setdefault(idx, {})[node_id] = (t_node, t_bus)
+    shutil.rmtree(tmp, ignore_errors=True)
     lat_node, lat_bus = [], []
     by_index = {idx: stamp for (_, _), (idx, stamp) in sent.items()}
     for idx, seen in rx.items():
@@ -163,14 +176,128 @@ def run(seconds: float, rate: float, landmarks: int) -> dict:
     }
 
 
+def run_loop(seconds: float, rate: float, landmarks: int) -> dict:
+    from firmware_py.clock import MonotonicClock
+    from firmware_py.config import Tt1dConfig, load_target_view
+    from firmware_py.control import HomingController
+    from firmware_py.loop import FirmwareLoop, make_estimator
+    from firmware_py.supervisor import Supervisor
+
+    cfg = Tt1dConfig()
+    loop_cfg = cfg.loop.model_copy(update={"rate_hz": rate})
+    clock = MonotonicClock(loop_cfg.spin_s)
+    wall_minus_mono = time.time() - time.monotonic()
+    src = BearingUdpSource(BearingUdpConfig(port=0), clock=clock.now)
+    tmp = Path(tempfile.mkdtemp(prefix="tt1d-can-bench-loop-"))
+    cmd_log, view = tmp / "cmd.csv", tmp / "target.json"
+    node = subprocess.Popen(
+        [sys.executable, "-m", "hil_sim.can_node", "--port", "0", "--bearing-udp",
+         f"127.0.0.1:{src.port}", "--bearing-rate", str(rate), "--landmarks", str(landmarks),
+         "--noise-deg", "0.05", "--target-view", str(view), "--cmd-log", str(cmd_log),
+         "--duration", str(seconds + 30)],
+        cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.PIPE, text=True)
+    drv = None
+    sends: dict[int, list[tuple[float, int | None, float | None]]] = {}
+    result = None
+    try:
+        ready_line = node.stdout.readline()
+        if not ready_line.startswith("READY"):
+            raise RuntimeError(f"node did not start: {ready_line!r}")
+        port = json.loads(ready_line.split(" ", 1)[1])["port"]
+        can_cfg = CanTransportConfig(port=port)
+        drv = OdriveCanDriver(can_cfg, cfg.robot)
+        drv.open()
+        loop = FirmwareLoop(config=loop_cfg,
+                            supervisor=Supervisor(cfg.robot, cfg.supervisor,
+                                                  max_frame_age=loop_cfg.max_frame_age),
+                            controller=HomingController(cfg.controller), driver=drv,
+                            source=src, target=load_target_view(view), clock=clock,
+                            estimator=make_estimator(cfg.estimation, np.random.default_rng(0)))
+        original = drv._send
+
+        def send(msg, now):  # every Set_Input_Vel, with the cycle's frame
+            ok = original(msg, now)
+            if ok and msg.arbitration_id & 0x1F == cs.Cmd.SET_INPUT_VEL:
+                frame = loop.frame
+                sends.setdefault(msg.arbitration_id >> 5, []).append(
+                    (time.time(), None if frame is None else int(frame.seq),
+                     src.last_arrival))
+            return ok
+
+        drv._send = send
+        result = loop.run(max_cycles=int(seconds * rate))
+        drv.stop()
+        time.sleep(0.2)
+    finally:
+        if drv is not None:
+            drv.close()
+        src.close()
+        if node.poll() is None:
+            node.send_signal(signal.SIGTERM)
+        try:
+            node.wait(10)
+        except subprocess.TimeoutExpired:
+            node.kill()
+            node.wait(5)
+    received: dict[int, list[tuple[float, float]]] = {}
+    with open(cmd_log, newline="") as f:
+        for row in csv.DictReader(f):
+            received.setdefault(int(row["arb_id"], 16) >> 5, []).append(
+                (float(row["rx_wall"]), float(row["bus_stamp"])))
+    shutil.rmtree(tmp, ignore_errors=True)
+    ids = sorted(sends)
+    n = min(min(len(sends[i]), len(received.get(i, []))) for i in ids) if ids else 0
+    # per cycle (k-th command of each axis): frame picked up -> both commands
+    seen_frames = set()
+    lat_bus, lat_node, compute = [], [], []
+    for k in range(n):
+        cycle = {sends[i][k][1:] for i in ids}      # both axes: one cycle, one frame
+        if len(cycle) != 1:
+            continue
+        ((seq, arrival),) = cycle
+        if seq is None or arrival is None or seq in seen_frames:
+            continue
+        seen_frames.add(seq)
+        t0 = arrival + wall_minus_mono
+        lat_node.append(max(received[i][k][0] for i in ids) - t0)
+        lat_bus.append(max(received[i][k][1] for i in ids) - t0)
+        compute.append(max(sends[i][k][0] for i in ids) - t0)
+    ms = 1e3
+
+    def row(v):
+        return {"p50": _pct(v, 50) * ms, "p99": _pct(v, 99) * ms, "max": _pct(v, 100) * ms}
+
+    return {
+        "level": "loop (FirmwareLoop: estimate + control + supervisor + driver)",
+        "cycles": int(getattr(result, "cycles", 0) or 0), "frames_consumed": len(seen_frames),
+        "commands_matched": n,   # command_counts: axis -> [sent, received by the node]
+        "command_counts": {str(i): [len(sends[i]), len(received.get(i, []))] for i in ids},
+        "pickup_to_sent_ms": row(compute), "pickup_to_bus_ms": row(lat_bus),
+        "pickup_to_node_ms": row(lat_node),
+        "loop_result": getattr(result, "result", str(result)),
+        "goal_p99_ms": GOAL_P99_MS,
+        "goal_met": bool(_pct(lat_node, 99) * ms <= GOAL_P99_MS),
+    }
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--rate", type=float, default=50.0)
     p.add_argument("--landmarks", type=int, default=60)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--driver-only", action="store_true")
     args = p.parse_args(argv)
+    import logging
+    # python-can's socketcand client warns on every TCP read that splits a frame (normal on
+    # loopback; docs/hil.md): keep the table readable
+    logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
     res = run(args.seconds, args.rate, args.landmarks)
+    if not args.driver_only:
+        try:
+            res["loop"] = run_loop(args.seconds, args.rate, args.landmarks)
+        except Exception as exc:  # noqa: BLE001 - report, do not hide, a missing piece
+            res["loop"] = {"error": f"{type(exc).__name__}: {exc}"}
     if args.json:
         print(json.dumps(res, indent=2))
     else:
@@ -186,6 +313,19 @@ def main(argv=None) -> int:
         r = res["bearing_jitter_at_controller_ms"]
         print(f"{'bearing jitter at controller |dt-T| (ms)':44s} {r['p50']:8.3f} {r['p99']:8.3f}")
         print(f"goal p99 <= {GOAL_P99_MS} ms: {'met' if res['goal_met'] else 'NOT met'}")
+        lp = res.get("loop")
+        if lp is not None and "error" in lp:
+            print(f"\nCAN path, loop: error: {lp['error']}")
+        elif lp is not None:
+            print(f"\nCAN path, {lp['level']}, {lp['cycles']} cycles, "
+                  f"{lp['frames_consumed']} frames consumed ({lp['loop_result']})")
+            print(f"{'metric':44s} {'p50':>8s} {'p99':>8s} {'max':>8s}")
+            for key, label in (("pickup_to_sent_ms", "frame picked up -> both cmds sent (ms)"),
+                               ("pickup_to_bus_ms", "frame picked up -> both cmds on bus (ms)"),
+                               ("pickup_to_node_ms", "frame picked up -> both at node (ms)")):
+                r = lp[key]
+                print(f"{label:44s} {r['p50']:8.3f} {r['p99']:8.3f} {r['max']:8.3f}")
+            print(f"goal p99 <= {GOAL_P99_MS} ms: {'met' if lp['goal_met'] else 'NOT met'}")
     return 0 if res["matched"] > 0 else 1
 
 

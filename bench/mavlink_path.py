@@ -162,15 +162,19 @@ def bench_loop(seconds: float, rate: float) -> dict:
                             controller=HomingController(cfg.controller), driver=drv,
                             source=source, target=target, clock=clock,
                             estimator=make_estimator(cfg.estimation, np.random.default_rng(0)))
-        sends = []  # (frame seq, frame arrival on our clock, send done, mavlink seq)
+        # (frame seq, frame arrival on our clock, send call, send done, mavlink seq); the
+        # vehicle often reads the datagram before the send call has returned, so the wire
+        # is matched from the call's start
+        sends = []
         original = drv.send_velocity
 
         def send_velocity(v, w, now):
             before = drv.counters["tx_setpoints"]
+            t_call = time.monotonic()
             original(v, w, now)
             if drv.counters["tx_setpoints"] > before and loop.frame is not None:
-                sends.append((int(loop.frame.seq), source.last_arrival, time.monotonic(),
-                              (drv.connection.mav.seq - 1) % 256))
+                sends.append((int(loop.frame.seq), source.last_arrival, t_call,
+                              time.monotonic(), (drv.connection.mav.seq - 1) % 256))
 
         drv.send_velocity = send_velocity
         try:
@@ -183,22 +187,22 @@ def bench_loop(seconds: float, rate: float) -> dict:
             stop_vehicle(proc)
         received, bearings = read_log(log)
     first = {}
-    for fseq, arrival, t_sent, mseq in sends:
-        first.setdefault(fseq, (arrival, t_sent, mseq))
-    rx = match([(t, m) for (_, t, m) in first.values()], received)
+    for fseq, arrival, t_call, t_done, mseq in sends:
+        first.setdefault(fseq, (arrival, t_call, t_done, mseq))
+    rx = match([(t, m) for (_, t, _, m) in first.values()], received)
     wire = []
-    for fseq, (_, t_sent, mseq) in first.items():
+    for fseq, (_, t_call, _, mseq) in first.items():
         if fseq in bearings:
-            got = match([(t_sent, mseq)], received)
+            got = match([(t_call, mseq)], received)
             if got.size:
-                wire.append(t_sent + got[0] - bearings[fseq])
-    cycle = np.array([t_sent - arr for (arr, t_sent, _) in first.values() if arr is not None])
+                wire.append(t_call + got[0] - bearings[fseq])
+    cycle = np.array([t_done - arr for (arr, _, t_done, _) in first.values() if arr is not None])
     return [
         {"name": "loop: bearing frame sent -> setpoint rx (frame_to_wire)",
          "frames": len(first), "matched": len(wire), **stats(np.array(wire))},
         {"name": "loop: frame picked up -> setpoint sent (cycle_to_wire)",
          "frames": len(first), "matched": int(cycle.size), **stats(cycle)},
-        {"name": "loop: setpoint sent -> vehicle rx", "matched": int(rx.size), **stats(rx),
+        {"name": "loop: setpoint send call -> vehicle rx", "matched": int(rx.size), **stats(rx),
          "loop_result": getattr(result, "result", str(result))},
     ]
 

@@ -11,7 +11,10 @@ a bearing source (plus the taught target view).
   with `drivers.bearing_udp.BearingUdpSource` (from the HIL simulator or a vision
   process) and need the taught ``target.view_file``.
 In simulation all randomness comes from ``transport.seed`` (numpy SeedSequence spawned
-per stream); field runs seed the estimator from the OS.
+per stream); field runs seed the estimator from the OS unless ``transport.seed`` is set
+(HIL runs set it, `tt1d hil`). ``transport.hil`` marks the HIL simulator as the peer
+(`firmware_py.config.CanTransport`); the factory builds the same driver either way and
+never gets the simulator's ground truth (``Transport.truth`` stays None).
 """
 
 from __future__ import annotations
@@ -63,7 +66,9 @@ def build_transport(cfg, clock) -> Transport:
         from drivers.bearing_udp import BearingUdpSource
 
         if target is None:
-            raise DriverError(f"transport {t.kind!r} needs target.view_file")
+            how = (" (`tt1d hil` sets it to the view the simulator measures)" if t.hil
+                   else "")
+            raise DriverError(f"transport {t.kind!r} needs target.view_file{how}")
         if t.kind == "can":
             from drivers.odrive_can import OdriveCanDriver
             driver = OdriveCanDriver(t.can, cfg.robot)
@@ -75,7 +80,7 @@ def build_transport(cfg, clock) -> Transport:
         except OSError as exc:
             raise DriverError(f"cannot listen for bearing frames on {t.bearing_udp.host}:"
                               f"{t.bearing_udp.port}: {exc}") from None
-        seed = np.random.SeedSequence().spawn(1)[0]
+        seed = np.random.SeedSequence(t.seed).spawn(1)[0]  # t.seed None: OS entropy
         return Transport(driver=driver, source=source, target=target,
                          rng=np.random.default_rng(seed))
     raise DriverError(f"unknown transport kind {t.kind!r}")  # pragma: no cover - validated

@@ -209,7 +209,10 @@ class OdriveCanDriver(BaseDriver):
                 bus.shutdown()
             except Exception:  # noqa: BLE001 - a dead bus may fail to shut down
                 pass
-        self._fault(f"CAN bus lost: {type(exc).__name__}: {exc}", now, send_zero=False)
+        # python-can's CanError text may embed a whole traceback: keep the message
+        text = str(exc).split("Traceback (most recent call last)")[0]
+        text = (text.strip().splitlines() or [""])[0].strip()
+        self._fault(f"CAN bus lost: {type(exc).__name__}: {text}", now, send_zero=False)
         # next attempt at the next poll, but never sooner than reconnect_interval after the
         # previous attempt (a bus that connects and dies at once is not hammered)
         self._next_reconnect = max(now, self._last_attempt + self.config.reconnect_interval)

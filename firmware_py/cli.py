@@ -14,6 +14,13 @@ from collections.abc import Sequence
 
 # Sub-command modules, in the order `tt1d --help` lists them.
 COMMAND_MODULES: tuple[str, ...] = (
+    "simulate",
+    "paper_table",
+    "run",
+    "check_config",
+    "report",
+    "teach",
+    "hil",
 )
 
 

@@ -106,25 +106,35 @@ class SimTransport(BaseModel):
 class CanTransport(BaseModel):
     """ODrive CANSimple base over CAN (`kind: can`): ``can`` is the driver's section
     (`drivers.odrive_can.CanTransportConfig`); bearing frames arrive over UDP
-    (``bearing_udp``: `drivers.bearing_udp.BearingUdpConfig`)."""
+    (``bearing_udp``: `drivers.bearing_udp.BearingUdpConfig`).
+
+    hil:  the peer is the HIL simulator (`tt1d hil`): allows ``loop.time_scale`` (the
+          simulator runs its plant at the same scale) and a target view taken from the
+          simulator at start-up. Never set it on a real robot.
+    seed: seeds the estimator's RANSAC (None: from the OS, the field default).
+    """
 
     model_config = ConfigDict(extra="forbid")
 
     kind: Literal["can"]
     can: CanTransportConfig = CanTransportConfig()
     bearing_udp: BearingUdpConfig = BearingUdpConfig()
+    hil: bool = False
+    seed: int | None = Field(default=None, ge=0)
 
 
 class MavlinkTransport(BaseModel):
     """ArduPilot Rover over MAVLink (`kind: mavlink`): ``mavlink`` is the driver's section
     (`drivers.mavlink_rover.MavlinkTransportConfig`); bearing frames arrive over UDP
-    (``bearing_udp``)."""
+    (``bearing_udp``); ``hil`` and ``seed`` as in `CanTransport`."""
 
     model_config = ConfigDict(extra="forbid")
 
     kind: Literal["mavlink"]
     mavlink: MavlinkTransportConfig = MavlinkTransportConfig()
     bearing_udp: BearingUdpConfig = BearingUdpConfig()
+    hil: bool = False
+    seed: int | None = Field(default=None, ge=0)
 
 
 TransportConfig = Annotated[Union[SimTransport, CanTransport, MavlinkTransport],
@@ -323,14 +333,15 @@ def cross_check(cfg: Tt1dConfig) -> list[str]:
     """Consistency between sections (each problem names the keys involved)."""
     problems = []
     sim = cfg.transport.kind == "sim"
-    if cfg.loop.time_scale != 1.0 and not sim:
+    hil = bool(getattr(cfg.transport, "hil", False))
+    if cfg.loop.time_scale != 1.0 and not (sim or hil):
         problems.append(f"loop.time_scale: only the sim transport can run faster or slower "
                         f"than real time (got {cfg.loop.time_scale:g} with transport.kind "
-                        f"{cfg.transport.kind!r})")
+                        f"{cfg.transport.kind!r}; a HIL simulator peer: transport.hil: true)")
     if cfg.controller.phi1_mode == "known" and not sim:
         problems.append("controller.phi1_mode: 'known' needs the true initial heading, which "
                         "only the sim transport has")
-    if cfg.target.view_file is None and not sim:
+    if cfg.target.view_file is None and not (sim or hil):
         problems.append(f"target.view_file: required with transport.kind "
                         f"{cfg.transport.kind!r} (only the simulator can measure the target)")
     if cfg.loop.min_triplets < cfg.estimation.min_inliers:

@@ -12,7 +12,7 @@ directions of `firmware_py.supervisor.RobotConfig`. Garbage frames for our node 
 itself (`hil_sim.socketcand_server`, default when the interface is socketcand and no
 external server is named), connects with python-can like any other client, publishes
 bearing frames of a seeded landmark world over UDP (`drivers.bearing_udp`) at
-``bearing_rate``, records the bus with python-can's own writers (``--record-can
+``bearing_rate``, prints ``STATUS {ground truth}`` lines at ``--status-rate`` Hz, records the bus with python-can's own writers (``--record-can
 FILE.log|.asc|.blf``), writes ground truth (``--truth-log FILE.csv``), the receive times
 of every Set_Input_Vel (``--cmd-log FILE.csv``) and a final JSON summary
 (``--stats FILE``, also printed as ``STATS {...}``). It prints ``READY {...}`` (JSON with
@@ -237,12 +237,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--outlier-ratio", type=float)
     p.add_argument("--bearing-udp", help="HOST:PORT to publish bearing frames to")
     p.add_argument("--bearing-rate", type=float, help="Hz")
+    p.add_argument("--truth-udp", metavar="HOST:PORT",
+                   help="simulator only: stream the true pose (hil_sim.truth_udp) for the "
+                        "rendered camera of `tt1d hil --camera rendered`")
+    p.add_argument("--truth-rate", type=float, default=100.0,
+                   help="Hz (simulated) of the --truth-udp stream")
     p.add_argument("--time-scale", type=float)
     p.add_argument("--record-can", type=Path, help=".log/.asc/.blf (python-can writers)")
     p.add_argument("--truth-log", type=Path, help="ground truth CSV")
     p.add_argument("--cmd-log", type=Path, help="CSV of Set_Input_Vel receive times")
     p.add_argument("--stats", type=Path, help="final JSON summary")
     p.add_argument("--duration", type=float, help="exit after this many wall seconds")
+    p.add_argument("--status-rate", type=float, default=0.0,
+                   help="print 'STATUS {ground truth}' lines at this many Hz (wall; 0: off)")
     p.add_argument("--target-view", type=Path,
                    help="write the target view (measured at the origin, heading 0; no "
                         "outliers) as a firmware_py.config target view JSON file")
@@ -337,6 +344,14 @@ def main(argv: list[str] | None = None) -> int:
         save_target_view(args.target_view, sensor.measure((0.0, 0.0, 0.0), outliers=False))
     sender = (BearingUdpSender(ncfg.bearing_host, ncfg.bearing_port)
               if ncfg.bearing_port is not None and ncfg.bearing_rate > 0 else None)
+    truth_out = None
+    if args.truth_udp:
+        from hil_sim.truth_udp import TruthPoseSender
+
+        host, _, port = args.truth_udp.rpartition(":")
+        truth_out = TruthPoseSender(host or "127.0.0.1", int(port))
+    truth_period = 1.0 / args.truth_rate if args.truth_rate > 0 else math.inf
+    next_truth_udp = 0.0
     record = _Recorder(args.record_can)
     truth_file = open(args.truth_log, "w", newline="") if args.truth_log else None
     truth = csv.writer(truth_file) if truth_file else None
@@ -367,6 +382,8 @@ def main(argv: list[str] | None = None) -> int:
     bearing_period = 1.0 / ncfg.bearing_rate if ncfg.bearing_rate > 0 else math.inf
     next_bearing = 0.0
     next_truth = 0.0
+    status_period = 1.0 / args.status_rate if args.status_rate > 0 else math.inf
+    next_status = time.monotonic() if args.status_rate > 0 else math.inf
     exit_code = 0
     print("READY " + json.dumps({"port": can_cfg.port, "interface": can_cfg.interface,
                                  "channel": can_cfg.channel, "landmarks": len(world)}),
@@ -402,6 +419,12 @@ def main(argv: list[str] | None = None) -> int:
                 frame = sensor.measure(node.plant.pose, stamp=now)
                 sender.send(frame, age=0.0)
                 node.counters["tx_bearing_frames"] += 1
+            if truth_out is not None and now >= next_truth_udp:
+                next_truth_udp = max(next_truth_udp + truth_period, now - truth_period)
+                truth_out.send(now, node.plant.pose)
+            if time.monotonic() >= next_status:
+                next_status = time.monotonic() + status_period
+                print("STATUS " + json.dumps(node.snapshot()), flush=True)
             if truth and now >= next_truth:
                 next_truth = max(next_truth + ncfg.truth_period, now)
                 truth.writerow(list(node.snapshot().values()))
@@ -421,6 +444,8 @@ def main(argv: list[str] | None = None) -> int:
                 f.close()
         if sender:
             sender.close()
+        if truth_out:
+            truth_out.close()
         try:
             bus.shutdown()
         except Exception:  # noqa: BLE001

@@ -284,6 +284,11 @@ class MavlinkVehicle:
     sensor, bearing_out: a `hil_sim.sensor.BearingSensor` and an object with
                     `send(frame, age)` (`drivers.bearing_udp.BearingUdpSender`): bearing
                     frames of the true pose at `bearing_rate` Hz.
+    time_scale:     clock seconds per wall second (a scaled `clock`); `run` converts its
+                    waits with it.
+    truth_out:      simulator only: an object with `send(t, pose)`
+                    (`hil_sim.truth_udp.TruthPoseSender`) getting the true pose at
+                    `truth_rate` Hz (the rendered camera of `tt1d hil --camera rendered`).
     """
 
     def __init__(self, config: MavlinkVehicleConfig | None = None, *,
@@ -291,8 +296,12 @@ class MavlinkVehicle:
                  wall_clock: Callable[[], float] = time.time,
                  tlog_path: str | None = None,
                  events: Callable[[dict], None] | None = None,
-                 sensor=None, bearing_out=None, bearing_rate: float = 50.0):
+                 sensor=None, bearing_out=None, bearing_rate: float = 50.0,
+                 time_scale: float = 1.0, truth_out=None, truth_rate: float = 100.0):
+        if not (math.isfinite(time_scale) and time_scale > 0.0):
+            raise ValueError(f"time_scale must be finite and > 0, got {time_scale}")
         self.config = config or MavlinkVehicleConfig()
+        self.time_scale = float(time_scale)
         self.clock = clock
         self.model = RoverModel(self.config, t0=clock())
         self._wall = wall_clock
@@ -302,10 +311,12 @@ class MavlinkVehicle:
         self.sensor = sensor
         self.bearing_out = bearing_out
         self.bearing_rate = float(bearing_rate)
+        self.truth_out = truth_out
+        self.truth_rate = float(truth_rate)
         self.conn = None
         self._t_boot = self.model.t
         self._next = {"heartbeat": -math.inf, "attitude": -math.inf, "position": -math.inf,
-                      "bearing": -math.inf}
+                      "bearing": -math.inf, "truth": -math.inf}
         self.setpoint_log: list[tuple[float, int, int]] | None = None
         self.counters = {"bad_data": 0, "ignored_foreign": 0, "commands": 0,
                          "setpoints": 0}
@@ -414,10 +425,20 @@ class MavlinkVehicle:
                 and self._due("bearing", self.bearing_rate, now)):
             frame = self.sensor.measure(self.model.plant.pose, stamp=now)
             self.bearing_out.send(frame, age=max(0.0, self.clock() - now))
+        if self.truth_out is not None and self._due("truth", self.truth_rate, now):
+            self.truth_out.send(now, self.model.plant.pose)
 
     def next_deadline(self) -> float:
-        """Earliest time a stream is due (s)."""
-        return min(self._next.values())
+        """Earliest time an active stream is due (s; inf when none is). Streams that are
+        off (rate 0, no output) do not count: their -inf would make `run` spin."""
+        c = self.config
+        rates = {"heartbeat": c.heartbeat_rate, "attitude": c.attitude_rate,
+                 "position": c.position_rate,
+                 "bearing": self.bearing_rate if (self.bearing_out is not None
+                                                  and self.sensor is not None) else 0.0,
+                 "truth": self.truth_rate if self.truth_out is not None else 0.0}
+        due = [self._next[k] for k, rate in rates.items() if rate > 0.0]
+        return min(due) if due else math.inf
 
     def run(self, duration: float, status_rate: float = 0.0,
             status: Callable[[dict], None] | None = None,
@@ -435,7 +456,7 @@ class MavlinkVehicle:
             if status is not None and status_rate > 0 and now >= next_status:
                 next_status = now + 1.0 / status_rate
                 status(self.model.status())
-            wait = max(0.0, min(max_wait, self.next_deadline() - self.clock()))
+            wait = max(0.0, min(max_wait, self.next_deadline() - self.clock())) / self.time_scale
             if fd is not None:
                 try:
                     select.select([fd], [], [], wait)
@@ -446,20 +467,24 @@ class MavlinkVehicle:
 
 
 # --------------------------------------------------------------------- process
-def simulated_scene(seed: int, noise_deg: float = 0.0):
-    """(sensor, target view) of the HIL scene: a `LandmarkWorld` at the paper's scale drawn
-    from `seed` and a `BearingSensor` (Gaussian noise `noise_deg`); the target view is the
-    noise-free frame at the origin, heading 0. The controller side calls this with the same
-    seed to get the taught target view."""
+def simulated_scene(seed: int, noise_deg: float = 0.0, *, world_config=None,
+                    sensor_config=None, path=None):
+    """(sensor, target view) of the HIL scene: a `LandmarkWorld` drawn from `seed` (at the
+    paper's scale unless `world_config` is given; landmarks kept `clearance` away from
+    `path`, vertices (x, z) m) and a `BearingSensor` (Gaussian noise `noise_deg`, or
+    `sensor_config` with outliers/dropouts); the target view is the noise-free frame at
+    the origin, heading 0. The controller side of the bench calls this with the same
+    seed to get the taught target view (`tt1d hil` reads ``--target-view`` instead)."""
     import numpy as np
 
     from hil_sim.sensor import BearingSensor, SensorConfig
     from hil_sim.world import PAPER_SCENE, LandmarkWorld
 
     world_ss, noise_ss = np.random.SeedSequence(int(seed)).spawn(2)
-    world = LandmarkWorld.random(np.random.default_rng(world_ss), PAPER_SCENE)
+    world = LandmarkWorld.random(np.random.default_rng(world_ss), world_config or PAPER_SCENE,
+                                 path=path)
     target = BearingSensor(world).measure((0.0, 0.0, 0.0), stamp=0.0)
-    sensor = BearingSensor(world, SensorConfig(noise_deg=noise_deg),
+    sensor = BearingSensor(world, sensor_config or SensorConfig(noise_deg=noise_deg),
                            rng=np.random.default_rng(noise_ss))
     return sensor, target
 
@@ -511,7 +536,23 @@ def main(argv=None) -> int:
     ap.add_argument("--bearing-rate", type=float, default=50.0)
     ap.add_argument("--bearing-noise-deg", type=float, default=0.0)
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--duration", type=float, default=600.0, help="s before exiting")
+    ap.add_argument("--duration", type=float, default=600.0,
+                    help="s (simulated) before exiting")
+    ap.add_argument("--time-scale", type=float, default=None,
+                    help="simulated seconds per wall second (default 1; or the scenario's)")
+    ap.add_argument("--scenario", default=None, metavar="FILE",
+                    help="hil_sim.scenario YAML: replaces --pose, --seed, --bearing-rate, "
+                         "--bearing-noise-deg and --guided-timeout, sets the landmark world, "
+                         "the sensor (outliers), the plant limits, the time scale and the "
+                         "refusals of its inject section")
+    ap.add_argument("--truth-udp", default=None, metavar="HOST:PORT",
+                    help="simulator only: stream the true pose (hil_sim.truth_udp) for the "
+                         "rendered camera of `tt1d hil --camera rendered`")
+    ap.add_argument("--truth-rate", type=float, default=100.0,
+                    help="Hz (simulated) of the --truth-udp stream")
+    ap.add_argument("--target-view", default=None, metavar="FILE",
+                    help="write the target view of the scene (noise-free, at the origin, "
+                         "heading 0) as a tt1d target view JSON file (the teach step)")
     args = ap.parse_args(argv)
 
     def say(d: dict) -> None:
@@ -523,31 +564,80 @@ def main(argv=None) -> int:
             return ROVER_MODES[t]
         return int(t)
 
+    scenario = None
     try:
+        if args.scenario:
+            from hil_sim.scenario import load_scenario
+
+            scenario = load_scenario(args.scenario)
+        refuse_modes = [mode_arg(m) for m in args.refuse_mode]
+        refuse_arm = args.refuse_arm
+        pose = (args.pose[0], args.pose[1], math.radians(args.pose[2]))
+        seed, bearing_rate, guided_timeout = args.seed, args.bearing_rate, args.guided_timeout
+        time_scale = 1.0
+        extra = {}
+        if scenario is not None:
+            pose, seed = scenario.initial_rad, scenario.seed
+            bearing_rate, guided_timeout = scenario.bearing_rate, scenario.guided_timeout
+            time_scale = scenario.time_scale
+            if scenario.inject.refuse_mode:
+                refuse_modes.append(ROVER_MODES["GUIDED"])
+            refuse_arm = refuse_arm or scenario.inject.refuse_arm
+            if scenario.plant is not None:
+                extra["plant"] = scenario.plant
+        if args.time_scale is not None:
+            time_scale = args.time_scale
+        if not (math.isfinite(time_scale) and 0.0 < time_scale <= 100.0):
+            raise ValueError(f"--time-scale must be in (0, 100], got {time_scale}")
         forbid = ([mode_arg(m) for m in args.forbid_arm_in] if args.forbid_arm_in is not None
                   else [ROVER_MODES["INITIALISING"]])
         cfg = MavlinkVehicleConfig(
             connection=args.connection, system_id=args.system_id, signing_key=args.signing_key,
             initial_mode=mode_arg(args.initial_mode),
-            refuse_modes=[mode_arg(m) for m in args.refuse_mode], arm_forbidden_modes=forbid,
-            refuse_arm=args.refuse_arm, guided_timeout=args.guided_timeout,
+            refuse_modes=refuse_modes, arm_forbidden_modes=forbid,
+            refuse_arm=refuse_arm, guided_timeout=guided_timeout,
             heartbeat_rate=args.heartbeat_rate, attitude_rate=args.attitude_rate,
-            position_rate=args.position_rate,
-            initial_pose=(args.pose[0], args.pose[1], math.radians(args.pose[2])))
-    except ValueError as exc:
+            position_rate=args.position_rate, initial_pose=pose, **extra)
+    except ValueError as exc:  # ScenarioError and pydantic's ValidationError included
         say({"event": "bad_config", "error": str(exc)})
         return 2
 
+    wall0 = time.monotonic()
+
+    def scaled_clock() -> float:
+        return (time.monotonic() - wall0) * time_scale
+
+    # real time keeps time.monotonic itself (the bench compares stamps across processes)
+    clock = time.monotonic if time_scale == 1.0 else scaled_clock
+
     sensor = sender = None
     bearing_log = [] if args.setpoint_log else None
+    if args.bearings_out or args.target_view:
+        if scenario is not None:
+            sensor, target = simulated_scene(
+                seed, world_config=scenario.world, sensor_config=scenario.sensor,
+                path=[pose[:2], (0.0, 0.0)])
+        else:
+            sensor, target = simulated_scene(seed, args.bearing_noise_deg)
+        if args.target_view:
+            from firmware_py.config import save_target_view
+
+            save_target_view(args.target_view, target)
     if args.bearings_out:
         from drivers.bearing_udp import BearingUdpSender
 
         host, port = args.bearings_out.rsplit(":", 1)
-        sensor, _ = simulated_scene(args.seed, args.bearing_noise_deg)
-        sender = _LoggingSender(BearingUdpSender(host, int(port)), time.monotonic, bearing_log)
-    vehicle = MavlinkVehicle(cfg, tlog_path=args.record_mavlink, events=say, sensor=sensor,
-                             bearing_out=sender, bearing_rate=args.bearing_rate)
+        sender = _LoggingSender(BearingUdpSender(host, int(port)), clock, bearing_log)
+    truth_out = None
+    if args.truth_udp:
+        from hil_sim.truth_udp import TruthPoseSender
+
+        host, port = args.truth_udp.rsplit(":", 1)
+        truth_out = TruthPoseSender(host or "127.0.0.1", int(port))
+    vehicle = MavlinkVehicle(cfg, clock=clock, tlog_path=args.record_mavlink, events=say,
+                             sensor=sensor, bearing_out=sender, bearing_rate=bearing_rate,
+                             time_scale=time_scale, truth_out=truth_out,
+                             truth_rate=args.truth_rate)
     if args.setpoint_log:
         vehicle.setpoint_log = []
     stop = {"flag": False}
@@ -577,6 +667,8 @@ def main(argv=None) -> int:
         vehicle.close()
         if sender is not None and hasattr(sender, "close"):
             sender.close()
+        if truth_out is not None:
+            truth_out.close()
     return 0
 
 

@@ -13,7 +13,6 @@ import json
 import math
 import os
 import queue
-import shutil
 import signal
 import socket
 import subprocess
@@ -324,13 +323,14 @@ def test_signing_both_sides_and_mismatched_keys(procs):
 
 
 def test_through_mavproxy(procs, tmp_path):
-    exe = shutil.which("mavproxy.py")
-    if exe is None:
-        pytest.skip("MAVProxy is not installed (pip install mavproxy)")
+    from firmware_py.app.hil import mavproxy_args, mavproxy_command
+
+    # the module with this interpreter: the mavproxy.py on PATH may be a pyenv shell shim
+    command = mavproxy_command()
+    if command is None:
+        pytest.skip("MAVProxy is not installed (.ci/run: pip install --no-deps mavproxy)")
     master, out = free_udp_port(), free_udp_port()
-    mp = Proc([sys.executable, exe, f"--master=udpin:127.0.0.1:{master}",
-               f"--out=udpout:127.0.0.1:{out}", "--daemon", "--non-interactive",
-               f"--state-basedir={tmp_path}", "--default-modules=", "--streamrate=-1"],
+    mp = Proc(mavproxy_args(command, master_port=master, out_port=out, state_dir=tmp_path),
               cwd=tmp_path)
     try:
         time.sleep(1.0)

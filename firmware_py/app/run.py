@@ -100,7 +100,8 @@ class Built:
 
 
 def make_clock(cfg):
-    """The loop clock: real monotonic, or scaled (sim with loop.time_scale != 1)."""
+    """The loop clock: real monotonic, or scaled (loop.time_scale != 1: the in-process
+    simulator, or a HIL simulator peer running at the same scale)."""
     from firmware_py.clock import MonotonicClock, ScaledClock
 
     if cfg.loop.time_scale != 1.0:
@@ -109,9 +110,13 @@ def make_clock(cfg):
 
 
 def build_loop(cfg, *, clock=None, record: bool | None = None, config_dump: dict | None = None,
-               record_threaded: bool = True) -> Built:
+               record_threaded: bool = True, record_name: str = "run", source=None,
+               target=None) -> Built:
     """Everything of a run from a validated config: transport, controller, supervisor,
-    estimator, run record, e-stop file input, and the `FirmwareLoop` tying them together."""
+    estimator, run record (``<root_dir>/<date-time>-<record_name>/``), e-stop file input,
+    and the `FirmwareLoop` tying them together. ``source`` / ``target`` replace the
+    transport's bearing source (closed) and target view: the rendered camera and the
+    view taught from it (`tt1d hil --camera rendered`)."""
     from drivers.factory import build_transport
     from firmware_py.config import resolved
     from firmware_py.control import HomingController
@@ -121,6 +126,14 @@ def build_loop(cfg, *, clock=None, record: bool | None = None, config_dump: dict
 
     clock = clock or make_clock(cfg)
     transport = build_transport(cfg, clock)
+    if source is not None:
+        try:
+            transport.source.close()
+        except Exception:  # noqa: BLE001 - the replaced source is not used
+            pass
+        transport.source = source
+    if target is not None:
+        transport.target = target
     phi1 = transport.phi1 if cfg.controller.phi1_mode == "known" else None
     controller = HomingController(cfg.controller, phi1=phi1)
     supervisor = Supervisor(cfg.robot, cfg.supervisor, max_frame_age=cfg.loop.max_frame_age)
@@ -128,7 +141,7 @@ def build_loop(cfg, *, clock=None, record: bool | None = None, config_dump: dict
     rec = None
     if cfg.logging.record if record is None else record:
         rec = RunRecord.create(cfg.logging.root_dir, config_dump or resolved(cfg),
-                               flush_interval=cfg.logging.flush_interval,
+                               name=record_name, flush_interval=cfg.logging.flush_interval,
                                threaded=record_threaded)
     estops = []
     if cfg.supervisor.estop_file:
