@@ -263,6 +263,15 @@ class FirmwareLoop:
                     source=str(tr.source), target=str(tr.target), cause=tr.cause)
         self._notify(f"tt1d: phase {tr.target} ({tr.cause})", fault=tr.target is Phase.FAULT)
 
+    def _with_source_reason(self, cause: str) -> str:
+        """The hold cause, plus the bearing source's own account when it has one that is
+        not "ok" (a camera source: "black image", "unreadable camera", ...)."""
+        status = getattr(self.source, "status", None)
+        reason = getattr(self.source, "reason", None)
+        if isinstance(status, str) and status != "ok" and isinstance(reason, str) and reason:
+            return f"{cause} (source {status}: {reason})"
+        return cause
+
     def _notify(self, text: str, fault: bool = False) -> None:
         """Tell the operator through the driver when it can (MAVLink STATUSTEXT to the
         ground station: `notify(text, severity)`); never raises, never blocks the cycle."""
@@ -399,7 +408,7 @@ class FirmwareLoop:
                 cmd = self.supervisor.zero(now, verdict.cause)
             elif verdict.action == "hold":
                 if phase is not Phase.HOLD:
-                    self.phases.go(Phase.HOLD, now, verdict.cause)
+                    self.phases.go(Phase.HOLD, now, self._with_source_reason(verdict.cause))
                 self._mission_last = None
                 cmd = self.supervisor.zero(now, verdict.cause)
             else:

@@ -12,7 +12,6 @@ import math
 import os
 import queue
 import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -41,19 +40,8 @@ ROBOT = RobotConfig(wheel_radius=0.08, wheel_separation=0.4, gear_ratio=1.0,
 
 def vcan_skip_reason(channel: str = "vcan0") -> str | None:
     """None when kernel SocketCAN with `channel` is usable here, else why not."""
-    if not hasattr(socket, "AF_CAN"):
-        return "this Python has no socket.AF_CAN"
-    try:
-        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-    except OSError as exc:
-        return f"kernel has no SocketCAN (AF_CAN: {exc})"
-    try:
-        s.bind((channel,))
-    except OSError as exc:
-        return f"no {channel} interface ({exc})"
-    finally:
-        s.close()
-    return None
+    from firmware_py.app.hil import kernel_can_unavailable
+    return kernel_can_unavailable(channel)
 
 
 class Proc:

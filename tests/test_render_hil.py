@@ -117,6 +117,8 @@ def test_camera_failure_mid_run_holds_with_zero(cfg, mode, status, why, caplog):
     # reason is in the log
     holds = [t for t in res.transitions if t.target is Phase.HOLD]
     assert holds and holds[0].t >= grabber.bad_since and holds[0].cause
+    # the recorded hold cause carries the camera's own account (firmware_py.loop)
+    assert f"(source {status}: " in holds[0].cause and why in holds[0].cause
     assert hil.loop.phases.phase is Phase.HOLD
     assert f"camera: {status}: {hil.source.reason}" in [
         r.getMessage() for r in caplog.records if r.name == "tt1d.vision"]
