@@ -413,7 +413,8 @@ class HomingController:
         tx, tz = self._target_xz(T)
         beta = math.atan2(tx, tz)
         diag = {"target_bearing": beta, "phi1": self._phi1 or 0.0, "normaliser": nrm}
-        crossed = self._beta_prev is not None and beta * self._beta_prev < 0.0
+        crossed = (self._beta_prev is not None and beta * self._beta_prev < 0.0
+                   and abs(beta) < 0.5 * math.pi)     # through 0, not through +-180 deg
         self._beta_prev = beta
         if (abs(beta) < math.radians(c.align_tolerance_deg) or crossed
                 or t - self._t_phase > c.align_timeout):

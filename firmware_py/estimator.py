@@ -35,7 +35,7 @@ from firmware_py import tensor_pose
 from firmware_py.angles import wrap, wrap_array
 from firmware_py.resection import Keyframe, refine_initial_view, resect, triangulate
 from firmware_py.tensor import (EstimationConfig, TensorError, TensorEstimate, estimate_tensor,
-                                metric_tensor, target_in_camera)
+                                metric_tensor, target_in_camera, validate_bearings)
 
 __all__ = ["OnlineEstimator", "start_parallax"]
 
@@ -172,8 +172,12 @@ class OnlineEstimator:
         self.keyframes.append((pos, Keyframe(th[0][idx], th[1][idx], th[2][idx])))
         del self.keyframes[:-c.keyframes]
         if len(self.keyframes) >= 2:
-            self.pose1, _ = refine_initial_view(self.pose1, [k[1] for k in self.keyframes],
-                                                min_parallax_deg=c.triangulation_min_parallax_deg)
+            try:
+                self.pose1, _ = refine_initial_view(
+                    self.pose1, [k[1] for k in self.keyframes],
+                    min_parallax_deg=c.triangulation_min_parallax_deg)
+            except TensorError:
+                return False                      # keep the geometry we have
             self.refinements += 1
             return True
         return False
@@ -181,16 +185,7 @@ class OnlineEstimator:
     # ---------------------------------------------------------------- resection
     def _resect(self, theta1, theta2, theta3) -> TensorEstimate:
         c = self.config
-        try:
-            th = [np.asarray(a, dtype=float).reshape(-1) for a in (theta1, theta2, theta3)]
-        except (TypeError, ValueError):
-            raise TensorError("bearings are not arrays of numbers") from None
-        if not (th[0].size == th[1].size == th[2].size):
-            raise TensorError(f"bearing arrays differ in length: {th[0].size}, "
-                              f"{th[1].size}, {th[2].size}")
-        if not all(np.all(np.isfinite(a)) for a in th):
-            raise TensorError("non-finite bearings")
-        th = [wrap_array(a) for a in th]
+        th = list(validate_bearings(theta1, theta2, theta3))
         r = self._resect_once(th)
         if self._keyframe(r, th):                 # pose1 refined: this frame again with it
             r = self._resect_once(th)

@@ -18,7 +18,8 @@ Per cycle (see docs/runtime.md):
 2. arming: ``driver.arm(now)`` until the base is ready, then the first frame with at
    least ``min_triplets`` features shared with the target view becomes the initial
    view (view 1) and the run enters bootstrap;
-3. on every new frame: triplets (initial, current, target) -> `estimate_tensor`;
+3. on every new frame: triplets (initial, current, target) -> the estimator
+   (`firmware_py.estimator.OnlineEstimator`: tensor, then resection);
 4. `Supervisor.assess` -> run / hold / fault; when running, the controller steps
    (through `Supervisor.step_controller`) and its phase drives the phase machine;
 5. `Supervisor.filter` limits the command; it goes to ``driver.send_velocity`` every
@@ -467,8 +468,11 @@ class FirmwareLoop:
         self.estimate = None
         try:
             self.controller.reset()
+            reset = getattr(self.estimator, "reset", None)   # a new initial view: new run
+            if callable(reset):
+                reset()
         except Exception as exc:  # noqa: BLE001
-            self._fault(now, f"controller reset failed: {type(exc).__name__}: {exc}")
+            self._fault(now, f"controller/estimator reset failed: {type(exc).__name__}: {exc}")
             return
         self._mission_t = 0.0
         self._mission_last = None

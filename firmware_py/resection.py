@@ -35,7 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_py.angles import wrap_array
-from firmware_py.tensor import TensorError
+from firmware_py.tensor import TensorError, target_in_camera
+from firmware_py.tensor_pose import pose_from_target
 
 __all__ = ["ResectionResult", "triangulate", "resect", "camera_from_pose", "refine_initial_view",
            "Keyframe"]
@@ -63,16 +64,15 @@ class ResectionResult:
 
 def camera_from_pose(pose) -> tuple[float, float, float, float]:
     """q = (sin phi, cos phi, tx, tz) of a pose (x, z, phi): its rotation and the target
-    (origin) in its camera frame."""
-    x, z, phi = (float(p) for p in pose)
-    s, c = math.sin(phi), math.cos(phi)
-    return s, c, -c * x - s * z, s * x - c * z
+    (origin) in its camera frame (`tensor.target_in_camera`)."""
+    phi = float(pose[2])
+    tx, tz = target_in_camera(pose)
+    return math.sin(phi), math.cos(phi), float(tx), float(tz)
 
 
 def _pose_from_q(q) -> tuple[float, float, float]:
     s, c, tx, tz = (float(e) for e in q)
-    # C = -R^T t with R = [[c, s], [-s, c]]
-    return -(c * tx - s * tz), -(s * tx + c * tz), math.atan2(s, c)
+    return pose_from_target((tx, tz), math.atan2(s, c))
 
 
 def triangulate(theta1, theta3, pose1, min_parallax_deg: float = 2.0
@@ -140,7 +140,19 @@ def _robust_sigma(e: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(e))) if e.size else 0.0
 
 
-def resect(theta2, points, *, threshold_rad: float = math.radians(2.0),
+def resect(theta2, points, **options) -> "ResectionResult":
+    """Pose of the current view from its bearings theta2 (rad) of known points (n, 2) in the
+    target frame (NaN rows = unusable points); see `_resect` for the options. Raises
+    TensorError on bad input or when no pose can be found (never a numpy error)."""
+    try:
+        return _resect(theta2, points, **options)
+    except (np.linalg.LinAlgError, TypeError, ValueError) as exc:
+        if isinstance(exc, TensorError):
+            raise
+        raise TensorError(f"resection failed: {exc}") from None
+
+
+def _resect(theta2, points, *, threshold_rad: float = math.radians(2.0),
            rng: np.random.Generator | None = None, hypotheses: int = 64,
            refine_iterations: int = 4, min_inliers: int = 5) -> ResectionResult:
     """Pose of the current view from its bearings theta2 (rad) of known points (n, 2) in the
@@ -257,8 +269,18 @@ def _keyframe_errors(pose1, frames, min_parallax_deg: float) -> np.ndarray:
     return np.where(ok & usable[kid], e, 0.1)   # unusable rays / keyframes: a fixed penalty
 
 
-def refine_initial_view(pose1, frames, *, iterations: int = 3,
-                        min_parallax_deg: float = 2.0) -> tuple[tuple[float, float, float], float]:
+def refine_initial_view(pose1, frames, **options) -> tuple[tuple[float, float, float], float]:
+    """`_refine_initial_view`, with numpy failures raised as TensorError."""
+    try:
+        return _refine_initial_view(pose1, frames, **options)
+    except (np.linalg.LinAlgError, TypeError, ValueError) as exc:
+        if isinstance(exc, TensorError):
+            raise
+        raise TensorError(f"refinement failed: {exc}") from None
+
+
+def _refine_initial_view(pose1, frames, *, iterations: int = 3,
+                         min_parallax_deg: float = 2.0) -> tuple[tuple[float, float, float], float]:
     """Refine the initial view's geometry (phi1 and the direction of its centre, |t1| = 1
     fixed) so that the current views of several keyframes resect with the least angular
     error (Gauss-Newton on 2 parameters, numerical Jacobian, a step is kept only when it

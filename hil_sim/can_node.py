@@ -209,6 +209,17 @@ class BaseNode:
 # ------------------------------------------------------------------------------ process
 
 
+
+
+def _loopback(text: str):
+    from hil_sim.truth_udp import loopback_address
+    return loopback_address(text)
+
+
+def _rate(text: str) -> float:
+    from hil_sim.truth_udp import positive_rate
+    return positive_rate(text)
+
 def _parse_pose(text: str) -> tuple[float, float, float]:
     try:
         x, z, phi_deg = (float(p) for p in text.split(","))
@@ -237,10 +248,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--outlier-ratio", type=float)
     p.add_argument("--bearing-udp", help="HOST:PORT to publish bearing frames to")
     p.add_argument("--bearing-rate", type=float, help="Hz")
-    p.add_argument("--truth-udp", metavar="HOST:PORT",
+    p.add_argument("--truth-udp", metavar="HOST:PORT", type=_loopback,
                    help="simulator only: stream the true pose (hil_sim.truth_udp) for the "
                         "rendered camera of `tt1d hil --camera rendered`")
-    p.add_argument("--truth-rate", type=float, default=100.0,
+    p.add_argument("--truth-rate", type=_rate, default=100.0,
                    help="Hz (simulated) of the --truth-udp stream")
     p.add_argument("--time-scale", type=float)
     p.add_argument("--record-can", type=Path, help=".log/.asc/.blf (python-can writers)")
@@ -348,8 +359,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.truth_udp:
         from hil_sim.truth_udp import TruthPoseSender
 
-        host, _, port = args.truth_udp.rpartition(":")
-        truth_out = TruthPoseSender(host or "127.0.0.1", int(port))
+        truth_out = TruthPoseSender(*args.truth_udp)
     truth_period = 1.0 / args.truth_rate if args.truth_rate > 0 else math.inf
     next_truth_udp = 0.0
     record = _Recorder(args.record_can)

@@ -467,6 +467,17 @@ class MavlinkVehicle:
 
 
 # --------------------------------------------------------------------- process
+
+
+def _loopback(text: str):
+    from hil_sim.truth_udp import loopback_address
+    return loopback_address(text)
+
+
+def _rate(text: str) -> float:
+    from hil_sim.truth_udp import positive_rate
+    return positive_rate(text)
+
 def simulated_scene(seed: int, noise_deg: float = 0.0, *, world_config=None,
                     sensor_config=None, path=None):
     """(sensor, target view) of the HIL scene: a `LandmarkWorld` drawn from `seed` (at the
@@ -545,10 +556,10 @@ def main(argv=None) -> int:
                          "--bearing-noise-deg and --guided-timeout, sets the landmark world, "
                          "the sensor (outliers), the plant limits, the time scale and the "
                          "refusals of its inject section")
-    ap.add_argument("--truth-udp", default=None, metavar="HOST:PORT",
+    ap.add_argument("--truth-udp", default=None, metavar="HOST:PORT", type=_loopback,
                     help="simulator only: stream the true pose (hil_sim.truth_udp) for the "
                          "rendered camera of `tt1d hil --camera rendered`")
-    ap.add_argument("--truth-rate", type=float, default=100.0,
+    ap.add_argument("--truth-rate", type=_rate, default=100.0,
                     help="Hz (simulated) of the --truth-udp stream")
     ap.add_argument("--target-view", default=None, metavar="FILE",
                     help="write the target view of the scene (noise-free, at the origin, "
@@ -632,8 +643,7 @@ def main(argv=None) -> int:
     if args.truth_udp:
         from hil_sim.truth_udp import TruthPoseSender
 
-        host, port = args.truth_udp.rsplit(":", 1)
-        truth_out = TruthPoseSender(host or "127.0.0.1", int(port))
+        truth_out = TruthPoseSender(*args.truth_udp)
     vehicle = MavlinkVehicle(cfg, clock=clock, tlog_path=args.record_mavlink, events=say,
                              sensor=sensor, bearing_out=sender, bearing_rate=bearing_rate,
                              time_scale=time_scale, truth_out=truth_out,
@@ -651,6 +661,10 @@ def main(argv=None) -> int:
         vehicle.open()
     except Exception as exc:  # noqa: BLE001
         say({"event": "fault", "error": f"cannot open {cfg.connection}: {exc}"})
+        for out in (truth_out, sender):
+            close = getattr(out, "close", None)
+            if callable(close):
+                close()
         return 1
     say({"event": "started", "connection": cfg.connection})
     try:

@@ -71,10 +71,40 @@ def decode_pose(data: bytes) -> tuple[int, float, tuple[float, float, float]]:
     return int(seq), float(t), (float(x), float(z), float(phi))
 
 
+LOOPBACK = ("127.0.0.1", "localhost")
+
+
+def loopback_address(text: str) -> tuple[str, int]:
+    """'HOST:PORT' with a loopback host (127.0.0.1 or localhost; empty = 127.0.0.1) and a
+    port 1-65535 -> (host, port). ValueError otherwise (argparse ``type=``: exit 2). The
+    true pose is simulator-only and never leaves this machine."""
+    host, sep, port = str(text).rpartition(":")
+    host = host or "127.0.0.1"
+    if not sep or host not in LOOPBACK:
+        raise ValueError(f"expected 127.0.0.1:PORT (loopback only), got {text!r}")
+    try:
+        p = int(port)
+    except ValueError:
+        raise ValueError(f"port must be an integer, got {port!r}") from None
+    if not 1 <= p <= 65535:
+        raise ValueError(f"port must be 1-65535, got {p}")
+    return host, p
+
+
+def positive_rate(text: str) -> float:
+    """A finite rate > 0 (Hz), for argparse ``type=``."""
+    r = float(text)
+    if not (math.isfinite(r) and r > 0):
+        raise ValueError(f"rate must be finite and > 0 Hz, got {text!r}")
+    return r
+
+
 class TruthPoseSender:
     """Sends the simulator's true pose (never raises on a missing receiver)."""
 
     def __init__(self, host: str, port: int):
+        if host not in LOOPBACK:
+            raise ValueError(f"the true-pose stream is loopback only, got host {host!r}")
         self.address = (host, int(port))
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.seq = 0
@@ -108,6 +138,8 @@ class TruthPoseReceiver:
                  clock: Callable[[], float] = time.monotonic, max_packets: int = 1024):
         if not (math.isfinite(timeout) and timeout > 0):
             raise ValueError(f"timeout must be finite and > 0 s, got {timeout}")
+        if host not in LOOPBACK:
+            raise ValueError(f"the true-pose stream is loopback only, got host {host!r}")
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((host, int(port)))
         self._sock.setblocking(False)

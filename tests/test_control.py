@@ -184,3 +184,17 @@ def test_align_ends_when_a_jittering_target_bearing_changes_sign():
         if out.phase == "position":
             break
     assert phases[-1] == "position" and len(phases) <= 3
+
+
+def test_align_sign_test_ignores_the_wrap_at_180_degrees():
+    """Facing away from the target, the bearing jitters across +-180 deg: that is not
+    'aligned'; align keeps turning."""
+    c1 = (-0.55, -1.35, math.radians(-35.0))
+    ctl = HomingController(ControllerConfig(), phi1=c1[2])
+    away = math.atan2(c1[0], -c1[1]) + math.pi
+    outs = []
+    for k in range(6):
+        jitter = math.radians(0.3) * (1 if k % 2 else -1)
+        pose = (c1[0], c1[1], away + jitter)
+        outs.append(ctl.step(0.1 * k, TensorEstimate.from_metric(metric_tensor(c1, pose))))
+    assert all(o.phase == "align" and abs(o.w) > 0.1 and o.v == 0.0 for o in outs)

@@ -153,3 +153,16 @@ def test_keyframes_refine_the_initial_view_geometry():
     assert after[0] < 0.6 * before[0] and after[1] < before[1], (before, after)
     _, same, n0 = run(0)
     assert n0 == 0 and same == before
+
+
+def test_two_dimensional_bearings_are_rejected_in_the_resection_stage_too():
+    v = Views()
+    est = OnlineEstimator(EstimationConfig(), np.random.default_rng(1))
+    for pose in along(C1, np.arange(0.0, 0.3, 0.01)):
+        est(*v.at(pose))
+    assert est.stage == "resection"
+    th1, th2, th3 = v.at((0.1, -0.2, 0.0))
+    with pytest.raises(TensorError, match="1-D"):
+        est(th1.reshape(10, 10), th2.reshape(10, 10), th3.reshape(10, 10))
+    with pytest.raises(TensorError):
+        est(th1, ["a"] * th2.size, th3)

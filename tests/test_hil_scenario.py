@@ -412,3 +412,30 @@ def test_readme_main_command_is_bare_tt1d_hil_on_the_embedded_default(tmp_path):
     args = hil.simulator_args(sc, _cfg(), tmp_path, bearing_port=40001,
                               mavlink_port=None, record=None)
     assert args[0] == "hil_sim.can_node" and "--serve" in args
+
+
+def test_truth_stream_addresses_are_loopback_only_and_rates_positive():
+    from hil_sim.truth_udp import (TruthPoseReceiver, TruthPoseSender, loopback_address,
+                                   positive_rate)
+    assert loopback_address("127.0.0.1:5000") == ("127.0.0.1", 5000)
+    assert loopback_address(":5001") == ("127.0.0.1", 5001)
+    for bad in ["10.0.0.1:5000", "0.0.0.0:5000", "127.0.0.1", "127.0.0.1:x", "127.0.0.1:0",
+                "127.0.0.1:70000"]:
+        with pytest.raises(ValueError):
+            loopback_address(bad)
+    for bad in ["nan", "-1", "0", "inf"]:
+        with pytest.raises(ValueError):
+            positive_rate(bad)
+    with pytest.raises(ValueError, match="loopback"):
+        TruthPoseSender("192.168.1.2", 5000)
+    with pytest.raises(ValueError, match="loopback"):
+        TruthPoseReceiver("0.0.0.0", 0)
+
+
+def test_final_pose_reports_are_parsed_defensively():
+    from firmware_py.app.hil import _pose_of
+    assert _pose_of({"x": 0.1, "z": -0.2, "phi": 0.03}) == (0.1, -0.2, 0.03)
+    assert _pose_of({"pose": [0.1, -0.2, 0.03]}) == (0.1, -0.2, 0.03)
+    for bad in [{}, {"x": 1.0}, {"pose": 3}, {"pose": [1, 2]}, {"pose": ["a", 1, 2]},
+                {"x": float("nan"), "z": 0, "phi": 0}, None, "pose"]:
+        assert _pose_of(bad) is None

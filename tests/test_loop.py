@@ -96,6 +96,7 @@ def test_fault_latches_and_reset_returns_to_idle_then_runs_again():
     rig.loop.start(rig.clock.now())
     rig.until(Phase.BOOTSTRAP)
     assert rig.controller.resets == 2
+    assert rig.estimator.resets == 2      # the estimator forgets the last run's view 1
 
 
 def test_initial_view_is_the_first_usable_frame_after_the_base_is_ready():

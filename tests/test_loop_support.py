@@ -37,9 +37,14 @@ class FakeEstimator:
 
     def __init__(self):
         self.calls = 0
+        self.resets = 0
         self.inliers = None
         self.trustworthy = True
         self.fail: Exception | None = None
+
+    def reset(self):
+        """A new run (new initial view): the loop calls this when it starts one."""
+        self.resets += 1
 
     def __call__(self, theta1, theta2, theta3):
         self.calls += 1

@@ -96,6 +96,7 @@ class SimulatorProcess:
         self._lock = threading.Lock()
         self._ready = threading.Event()
         self._ended = threading.Event()
+        self.bad_lines = 0                    # simulator output lines that did not parse
         self.stdout_path = workdir / "simulator.stdout"
         self.stderr_path = workdir / "simulator.stderr"
         self._out = open(self.stdout_path, "w", encoding="utf-8")  # noqa: SIM115
@@ -120,7 +121,10 @@ class SimulatorProcess:
         try:
             for line in self.proc.stdout:
                 self._out.write(line)
-                self._line(line.strip())
+                try:
+                    self._line(line.strip())
+                except (KeyError, TypeError, ValueError, IndexError):
+                    self.bad_lines += 1       # keep draining the pipe whatever it says
         except (OSError, ValueError):
             pass
         finally:
@@ -339,39 +343,19 @@ def simulator_args(sc, cfg, workdir: Path, *, bearing_port: int, mavlink_port: i
 
 
 # ----------------------------------------------------------------------------- rendered camera
-@dataclass
-class RenderedSource:
-    """The simulated camera of ``--camera rendered`` (controller process): images of the
-    scenario's textured scene rendered at the true pose streamed by the simulator."""
-
-    source: object            # firmware_py.vision.frontend.VisionBearingSource
-    target_frame: object      # drivers.base.BearingFrame: the view taught from renders
-    target_view: object       # firmware_py.vision.target_view.TargetView
-    receiver: object          # hil_sim.truth_udp.TruthPoseReceiver
-
-
-def build_rendered_source(cfg, sc, clock, receiver) -> RenderedSource:
-    """Renderer (scenario ``scene`` / ``render``, the controller's ``camera``
-    calibration), the front end (the controller's ``vision`` section) taught at the
-    origin from 3 rendered frames (teach by showing), and the `RenderedCamera` polled by
-    the loop on its clock at ``render.frame_rate_hz``; the pose comes from ``receiver``
+def build_rendered_source(cfg, sc, clock, receiver):
+    """The simulated camera of ``--camera rendered`` in the controller process:
+    `hil_sim.render.make_rendered_source` with the scenario's ``scene`` / ``render`` (they
+    take precedence over the controller config's), the controller's ``camera`` and
+    ``vision``, taught at the origin from rendered frames, the pose from ``receiver``
     (None while no fresh truth pose: no frame, the loop holds on frame age)."""
     import numpy as np
 
-    from firmware_py.vision.camera_model import CameraModel
-    from firmware_py.vision.frontend import Frontend, VisionBearingSource
-    from hil_sim.render import RenderedCamera, Renderer
+    from hil_sim.render import make_rendered_source
 
-    cam = CameraModel(cfg.camera)
-    renderer = Renderer(sc.scene.build(), cam, sc.render)
-    rng = np.random.default_rng(np.random.SeedSequence([int(sc.seed), 0x7E4D]))
-    front = Frontend(cam, None, cfg.vision)
-    taught = front.teach([renderer.render((0.0, 0.0, 0.0), rng).image for _ in range(3)])
-    front.set_target(taught)
-    camera = RenderedCamera(renderer, receiver.pose, rng=rng, clock=clock.now,
-                            period=1.0 / sc.render.frame_rate_hz)
-    return RenderedSource(VisionBearingSource(camera, front), front.target_frame, taught,
-                          receiver)
+    return make_rendered_source(cfg, receiver.pose, clock=clock,
+                                seed=np.random.SeedSequence([int(sc.seed), 0x7E4D]),
+                                scene=sc.scene, render=sc.render)
 
 
 # ----------------------------------------------------------------------------- MAVProxy
@@ -471,6 +455,20 @@ def wait_for_vehicle_heartbeat(port: int, system_id: int, timeout: float,
 
 
 # ----------------------------------------------------------------------------- monitor
+def _pose_of(report) -> tuple[float, float, float] | None:
+    """(x m, z m, phi rad) from a simulator report ({x, z, phi} or {pose: [x, z, phi]}),
+    None when it is malformed or not finite."""
+    try:
+        if isinstance(report, dict) and "x" in report:
+            pose = (report["x"], report["z"], report["phi"])
+        else:
+            pose = tuple(report["pose"])
+        pose = tuple(float(v) for v in pose)
+    except (KeyError, TypeError, ValueError):
+        return None
+    return pose if len(pose) == 3 and all(math.isfinite(v) for v in pose) else None
+
+
 class Monitor:
     """A thread beside the loop: fault injection at loop times, the wall-time limit, and
     the progress display (stderr). Reads the loop's phase and clock; touches nothing of
@@ -529,7 +527,10 @@ class Monitor:
                                         "exceeded")
             if time.monotonic() >= next_progress:
                 next_progress += PROGRESS_PERIOD
-                self._progress(t)
+                try:
+                    self._progress(t)
+                except Exception:  # noqa: BLE001 - display only; the wall limit must live on
+                    log.exception("hil: progress display failed")
 
     def progress_text(self, t: float | None) -> str:
         pose = self.sim.truth.pose
@@ -701,11 +702,11 @@ def run_hil(args, progress_stream=None) -> tuple[int, dict]:
         truth = sim.truth
         final_pose, source = None, None
         if truth.final is not None:
-            f = truth.final
-            final_pose = (f["x"], f["z"], f["phi"]) if "x" in f else tuple(f["pose"])
+            final_pose = _pose_of(truth.final)
             source = "simulator final report"
-        elif truth.pose is not None:
-            final_pose, source = truth.pose, "simulator's last STATUS line (it did not report)"
+        if final_pose is None and truth.pose is not None:
+            final_pose = _pose_of({"pose": truth.pose})
+            source = "simulator's last STATUS line (no usable final report)"
         pos_err = head_err = None
         if final_pose is not None:
             pos_err, head_err = pose_error(final_pose)
@@ -755,7 +756,7 @@ def run_hil(args, progress_stream=None) -> tuple[int, dict]:
                 if (workdir / name).exists():
                     shutil.move(str(workdir / name), str(record_dir / dest))
             if rendered is not None:
-                rendered.target_view.save(record_dir / "target_view_rendered.npz")
+                rendered.target.save(record_dir / "target_view_rendered.npz")
             (record_dir / "scenario.yaml").write_text(yaml.safe_dump(sc.resolved(),
                                                                      sort_keys=False))
             write_json_atomic(record_dir / "hil.json", summary)
