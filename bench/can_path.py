@@ -58,6 +58,20 @@ from firmware_py.supervisor import RobotConfig  # noqa: E402
 GOAL_P99_MS = 5.0
 
 
+
+def _shutdown(drv, src, node) -> None:
+    """Close the driver and the bearing source, stop the node process (bounded waits)."""
+    if drv is not None:
+        drv.close()
+    src.close()
+    if node.poll() is None:
+        node.send_signal(signal.SIGTERM)
+    try:
+        node.wait(10)
+    except subprocess.TimeoutExpired:
+        node.kill()
+        node.wait(5)
+
 def _pct(values, q) -> float:
     return float(np.percentile(np.asarray(values), q)) if len(values) else float("nan")
 
@@ -117,16 +131,7 @@ def run(seconds: float, rate: float, landmarks: int) -> dict:
         drv.stop()
         time.sleep(0.2)
     finally:
-        if drv is not None:
-            drv.close()
-        src.close()
-        if node.poll() is None:
-            node.send_signal(signal.SIGTERM)
-        try:
-            node.wait(10)
-        except subprocess.TimeoutExpired:
-            node.kill()
-            node.wait(5)
+        _shutdown(drv, src, node)
     # match the node's receive log to the frames
     rx: dict[int, dict[int, tuple[float, float]]] = {}
     per_axis: dict[int, list[float]] = {}
@@ -229,16 +234,7 @@ def run_loop(seconds: float, rate: float, landmarks: int) -> dict:
         drv.stop()
         time.sleep(0.2)
     finally:
-        if drv is not None:
-            drv.close()
-        src.close()
-        if node.poll() is None:
-            node.send_signal(signal.SIGTERM)
-        try:
-            node.wait(10)
-        except subprocess.TimeoutExpired:
-            node.kill()
-            node.wait(5)
+        _shutdown(drv, src, node)
     received: dict[int, list[tuple[float, float]]] = {}
     with open(cmd_log, newline="") as f:
         for row in csv.DictReader(f):
