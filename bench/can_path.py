@@ -59,6 +59,14 @@ GOAL_P99_MS = 5.0
 
 
 
+def _print_rows(stats: dict, rows) -> None:
+    """The table header and one p50 / p99 / max row per (key, label), ms."""
+    print(f"{'metric':44s} {'p50':>8s} {'p99':>8s} {'max':>8s}")
+    for key, label in rows:
+        r = stats[key]
+        print(f"{label:44s} {r['p50']:8.3f} {r['p99']:8.3f} {r['max']:8.3f}")
+
+
 def _shutdown(drv, src, node) -> None:
     """Close the driver and the bearing source, stop the node process (bounded waits)."""
     if drv is not None:
@@ -300,12 +308,9 @@ def main(argv=None) -> int:
         print(f"CAN path, {res['level']}")
         print(f"{res['transport']}, {res['rate_hz']:g} Hz, {res['frames']} frames, "
               f"{res['matched']} matched")
-        print(f"{'metric':44s} {'p50':>8s} {'p99':>8s} {'max':>8s}")
-        for key, label in (("latency_bus_ms", "latency frame -> both cmds on bus (ms)"),
-                           ("latency_node_ms", "latency frame -> both cmds at node (ms)"),
-                           ("command_jitter_ms", "command jitter at node |dt-T| (ms)")):
-            r = res[key]
-            print(f"{label:44s} {r['p50']:8.3f} {r['p99']:8.3f} {r['max']:8.3f}")
+        _print_rows(res, (("latency_bus_ms", "latency frame -> both cmds on bus (ms)"),
+                          ("latency_node_ms", "latency frame -> both cmds at node (ms)"),
+                          ("command_jitter_ms", "command jitter at node |dt-T| (ms)")))
         r = res["bearing_jitter_at_controller_ms"]
         print(f"{'bearing jitter at controller |dt-T| (ms)':44s} {r['p50']:8.3f} {r['p99']:8.3f}")
         print(f"goal p99 <= {GOAL_P99_MS} ms: {'met' if res['goal_met'] else 'NOT met'}")
@@ -315,12 +320,9 @@ def main(argv=None) -> int:
         elif lp is not None:
             print(f"\nCAN path, {lp['level']}, {lp['cycles']} cycles, "
                   f"{lp['frames_consumed']} frames consumed ({lp['loop_result']})")
-            print(f"{'metric':44s} {'p50':>8s} {'p99':>8s} {'max':>8s}")
-            for key, label in (("pickup_to_sent_ms", "frame picked up -> both cmds sent (ms)"),
-                               ("pickup_to_bus_ms", "frame picked up -> both cmds on bus (ms)"),
-                               ("pickup_to_node_ms", "frame picked up -> both at node (ms)")):
-                r = lp[key]
-                print(f"{label:44s} {r['p50']:8.3f} {r['p99']:8.3f} {r['max']:8.3f}")
+            _print_rows(lp, (("pickup_to_sent_ms", "frame picked up -> both cmds sent (ms)"),
+                             ("pickup_to_bus_ms", "frame picked up -> both cmds on bus (ms)"),
+                             ("pickup_to_node_ms", "frame picked up -> both at node (ms)")))
             print(f"goal p99 <= {GOAL_P99_MS} ms: {'met' if lp['goal_met'] else 'NOT met'}")
     return 0 if res["matched"] > 0 else 1
 

@@ -145,19 +145,18 @@ class BearingUdpSource(BearingSource):
         self._sock.close()
 
 
-class BearingUdpSender:
-    """Sends bearing frames to a `BearingUdpSource` (default 127.0.0.1:DEFAULT_PORT)."""
+class DatagramSender:
+    """UDP datagrams to one address; never raises on a missing receiver (counted)."""
 
-    def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT):
+    def __init__(self, host: str, port: int):
         self.address = (host, int(port))
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sent = 0
         self.errors = 0
 
-    def send(self, frame: BearingFrame, age: float = 0.0) -> bool:
-        """Send one frame; returns False (counted) when the datagram could not be sent
-        (e.g. nobody listening yet: ECONNREFUSED on loopback)."""
-        data = encode_frame(frame, age)
+    def send_bytes(self, data: bytes) -> bool:
+        """Send one datagram; returns False (counted) when it could not be sent (e.g.
+        nobody listening yet: ECONNREFUSED on loopback)."""
         try:
             self._sock.sendto(data, self.address)
         except OSError:
@@ -168,3 +167,14 @@ class BearingUdpSender:
 
     def close(self) -> None:
         self._sock.close()
+
+
+class BearingUdpSender(DatagramSender):
+    """Sends bearing frames to a `BearingUdpSource` (default 127.0.0.1:DEFAULT_PORT)."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT):
+        super().__init__(host, port)
+
+    def send(self, frame: BearingFrame, age: float = 0.0) -> bool:
+        """Send one frame; False (counted) when the datagram could not be sent."""
+        return self.send_bytes(encode_frame(frame, age))

@@ -26,6 +26,7 @@ paper's use of the raw estimate).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import replace
 
@@ -77,8 +78,9 @@ def _circular_median(angles: list[float]) -> float:
     return float(a[int(np.argmin(dev))])
 
 
+@functools.cache
 def _warm_up() -> None:
-    """Run the resection once on a synthetic scene: the first call of numpy's batched
+    """Run the resection once per process on a synthetic scene: the first call of numpy's batched
     linear algebra costs about 30 ms, which would otherwise land in the control cycle
     that ends the baseline stage. Uses its own rng (the estimator's stream is untouched)."""
     ang = np.linspace(-3.0, 3.0, 12)
@@ -102,7 +104,6 @@ class OnlineEstimator:
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.reset()
         _warm_up()
-
 
     def reset(self) -> None:
         """Back to the baseline stage (a new run, a new initial view)."""

@@ -29,6 +29,7 @@ q is fixed by cheirality (points in front: u . p > 0). RANSAC with 3-point sampl
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -140,25 +141,31 @@ def _robust_sigma(e: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(e))) if e.size else 0.0
 
 
-def resect(theta2, points, **options) -> "ResectionResult":
-    """Pose of the current view from its bearings theta2 (rad) of known points (n, 2) in the
-    target frame (NaN rows = unusable points); see `_resect` for the options. Raises
-    TensorError on bad input or when no pose can be found (never a numpy error)."""
-    try:
-        return _resect(theta2, points, **options)
-    except (np.linalg.LinAlgError, TypeError, ValueError) as exc:
-        if isinstance(exc, TensorError):
-            raise
-        raise TensorError(f"resection failed: {exc}") from None
+def _tensor_errors(what: str):
+    """Decorator: numpy / conversion failures of the wrapped function are raised as
+    TensorError ("<what> failed: ..."); a TensorError passes unchanged."""
+    def wrap_fn(fn):
+        @functools.wraps(fn)
+        def checked(*args, **kwargs):
+            try:
+                return fn(*args, **kwargs)
+            except TensorError:
+                raise
+            except (np.linalg.LinAlgError, TypeError, ValueError) as exc:
+                raise TensorError(f"{what} failed: {exc}") from None
+        return checked
+    return wrap_fn
 
 
-def _resect(theta2, points, *, threshold_rad: float = math.radians(2.0),
+@_tensor_errors("resection")
+def resect(theta2, points, *, threshold_rad: float = math.radians(2.0),
            rng: np.random.Generator | None = None, hypotheses: int = 64,
            refine_iterations: int = 4, min_inliers: int = 5) -> ResectionResult:
     """Pose of the current view from its bearings theta2 (rad) of known points (n, 2) in the
     target frame (NaN rows = unusable points). RANSAC (3-point samples, `hypotheses` at a
     time, all scored at once) with the angular error and `threshold_rad`, then IRLS on the
-    inliers. Raises TensorError with fewer than `min_inliers` usable points or inliers."""
+    inliers. Raises TensorError with fewer than `min_inliers` usable points or inliers, and
+    on any numpy failure (never a numpy error)."""
     th2 = wrap_array(np.asarray(theta2, dtype=float).reshape(-1))
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
     if th2.size != pts.shape[0]:
@@ -269,18 +276,9 @@ def _keyframe_errors(pose1, frames, min_parallax_deg: float) -> np.ndarray:
     return np.where(ok & usable[kid], e, 0.1)   # unusable rays / keyframes: a fixed penalty
 
 
-def refine_initial_view(pose1, frames, **options) -> tuple[tuple[float, float, float], float]:
-    """`_refine_initial_view`, with numpy failures raised as TensorError."""
-    try:
-        return _refine_initial_view(pose1, frames, **options)
-    except (np.linalg.LinAlgError, TypeError, ValueError) as exc:
-        if isinstance(exc, TensorError):
-            raise
-        raise TensorError(f"refinement failed: {exc}") from None
-
-
-def _refine_initial_view(pose1, frames, *, iterations: int = 3,
-                         min_parallax_deg: float = 2.0) -> tuple[tuple[float, float, float], float]:
+@_tensor_errors("refinement")
+def refine_initial_view(pose1, frames, *, iterations: int = 3,
+                        min_parallax_deg: float = 2.0) -> tuple[tuple[float, float, float], float]:
     """Refine the initial view's geometry (phi1 and the direction of its centre, |t1| = 1
     fixed) so that the current views of several keyframes resect with the least angular
     error (Gauss-Newton on 2 parameters, numerical Jacobian, a step is kept only when it

@@ -33,6 +33,8 @@ import time
 from collections import Counter
 from collections.abc import Callable
 
+from drivers.bearing_udp import DatagramSender
+
 MAGIC = b"TT1T"
 VERSION = 1
 PACKET = struct.Struct("<4sB3sIdddd")
@@ -99,31 +101,19 @@ def positive_rate(text: str) -> float:
     return r
 
 
-class TruthPoseSender:
+class TruthPoseSender(DatagramSender):
     """Sends the simulator's true pose (never raises on a missing receiver)."""
 
     def __init__(self, host: str, port: int):
         if host not in LOOPBACK:
             raise ValueError(f"the true-pose stream is loopback only, got host {host!r}")
-        self.address = (host, int(port))
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        super().__init__(host, port)
         self.seq = 0
-        self.sent = 0
-        self.errors = 0
 
     def send(self, t: float, pose) -> bool:
         data = encode_pose(self.seq, t, pose)
         self.seq += 1
-        try:
-            self._sock.sendto(data, self.address)
-        except OSError:
-            self.errors += 1
-            return False
-        self.sent += 1
-        return True
-
-    def close(self) -> None:
-        self._sock.close()
+        return self.send_bytes(data)
 
 
 class TruthPoseReceiver:

@@ -86,6 +86,15 @@ class SimTruth:
     statustext: list = field(default_factory=list)
 
 
+def _file_tail(handle, path: Path, n: int) -> str:
+    """The last n characters of a child's log file (flushed first); "" when unreadable."""
+    try:
+        handle.flush()
+        return path.read_text(encoding="utf-8", errors="replace")[-n:].strip()
+    except OSError:
+        return ""
+
+
 class SimulatorProcess:
     """The simulator subprocess; its stdout is parsed by a reader thread (bounded waits
     everywhere, killed in `kill`)."""
@@ -178,11 +187,7 @@ class SimulatorProcess:
         return self.truth.ready
 
     def stderr_tail(self, n: int = 800) -> str:
-        try:
-            self._err.flush()
-            return self.stderr_path.read_text(encoding="utf-8", errors="replace")[-n:].strip()
-        except OSError:
-            return ""
+        return _file_tail(self._err, self.stderr_path, n)
 
     def sigkill(self) -> None:
         """Fault injection: SIGKILL now."""
@@ -401,11 +406,7 @@ class RouterProcess:
         return self.proc.poll() is None
 
     def output_tail(self, n: int = 800) -> str:
-        try:
-            self._out.flush()
-            return self.stdout_path.read_text(encoding="utf-8", errors="replace")[-n:].strip()
-        except OSError:
-            return ""
+        return _file_tail(self._out, self.stdout_path, n)
 
     def kill(self) -> int | None:
         if self.alive():
