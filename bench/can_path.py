@@ -19,7 +19,7 @@ frame. All times are ``time.time()`` of one machine (both processes). Goal: p99 
 <= 5 ms.
 
 Then (LOOP LEVEL, unless ``--driver-only``) the same with the runtime's
-`firmware_py.loop.FirmwareLoop` at ``--rate`` Hz in between (estimate -> controller ->
+`firmware_py.runtime.loop.FirmwareLoop` at ``--rate`` Hz in between (estimate -> controller ->
 supervisor -> driver, the real estimator on the node's bearing frames, the target view
 the node measures): for every cycle that consumed a new frame, frame picked up at the
 cycle start -> both Set_Input_Vel of that cycle on the bus / at the node. Frames and
@@ -53,7 +53,7 @@ sys.path.insert(0, str(ROOT))
 from drivers import cansimple as cs  # noqa: E402
 from drivers.bearing_udp import BearingUdpConfig, BearingUdpSource  # noqa: E402
 from drivers.odrive_can import CanTransportConfig, OdriveCanDriver  # noqa: E402
-from firmware_py.supervisor import RobotConfig  # noqa: E402
+from firmware_py.runtime.supervisor import RobotConfig  # noqa: E402
 
 GOAL_P99_MS = 5.0
 
@@ -190,11 +190,10 @@ def run(seconds: float, rate: float, landmarks: int) -> dict:
 
 
 def run_loop(seconds: float, rate: float, landmarks: int) -> dict:
-    from firmware_py.clock import MonotonicClock
-    from firmware_py.config import Tt1dConfig, load_target_view
-    from firmware_py.control import HomingController
-    from firmware_py.loop import FirmwareLoop, make_estimator
-    from firmware_py.supervisor import Supervisor
+    from firmware_py.app.config import Tt1dConfig
+    from firmware_py.app.wiring import Transport, build_loop
+    from firmware_py.core.clock import MonotonicClock
+    from firmware_py.vision.target_view import load_target_view
 
     cfg = Tt1dConfig()
     loop_cfg = cfg.loop.model_copy(update={"rate_hz": rate})
@@ -220,12 +219,10 @@ def run_loop(seconds: float, rate: float, landmarks: int) -> dict:
         can_cfg = CanTransportConfig(port=port)
         drv = OdriveCanDriver(can_cfg, cfg.robot)
         drv.open()
-        loop = FirmwareLoop(config=loop_cfg,
-                            supervisor=Supervisor(cfg.robot, cfg.supervisor,
-                                                  max_frame_age=loop_cfg.max_frame_age),
-                            controller=HomingController(cfg.controller), driver=drv,
-                            source=src, target=load_target_view(view), clock=clock,
-                            estimator=make_estimator(cfg.estimation, np.random.default_rng(0)))
+        transport = Transport(driver=drv, source=src, target=load_target_view(view),
+                              rng=np.random.default_rng(0))
+        loop = build_loop(Tt1dConfig(loop=loop_cfg), clock=clock, transport=transport,
+                          record=False).loop
         original = drv._send
 
         def send(msg, now):  # every Set_Input_Vel, with the cycle's frame

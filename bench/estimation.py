@@ -1,4 +1,4 @@
-"""Benchmark of `firmware_py.tensor.estimate_tensor`: time, success and accuracy.
+"""Benchmark of `firmware_py.core.tensor.estimate_tensor`: time, success and accuracy.
 
 For n triplets x outlier ratio x bearing noise it prints the median and p99 wall time of
 one estimate, the success rate and the median angle between estimated and true tensor.
@@ -25,9 +25,14 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from firmware_py.tensor import (  # noqa: E402
-    CALIBRATED_CONSTRAINTS, EstimationConfig, bearing_vectors, bearings_of_points,
-    estimate_tensor, metric_tensor, transfer_residuals,
+from firmware_py.core.tensor import (  # noqa: E402
+    CALIBRATED_CONSTRAINTS,
+    EstimationConfig,
+    bearing_vectors,
+    bearings_of_points,
+    estimate_tensor,
+    metric_tensor,
+    transfer_residuals,
 )
 from hil_sim.world import LandmarkWorld, WorldConfig  # noqa: E402
 

@@ -26,7 +26,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
-from firmware_py.control import ControllerConfig  # noqa: E402
+from firmware_py.core.control import ControllerConfig  # noqa: E402
 from hil_sim.offline import PAPER_POSES, SimulationConfig, run  # noqa: E402
 from hil_sim.sensor import SensorConfig  # noqa: E402
 from hil_sim.world import PAPER_SCENE, ROOM_SCENE  # noqa: E402

@@ -2,11 +2,11 @@
 
     python bench/loop.py [--duration 60] [--rate 50] [--spin-ms 2] [--no-record] [--json]
 
-The loop (`firmware_py.loop.FirmwareLoop`) runs on `MonotonicClock` at ``--rate`` Hz for
+The loop (`firmware_py.runtime.loop.FirmwareLoop`) runs on `MonotonicClock` at ``--rate`` Hz for
 ``--duration`` s with: a fake base (`drivers.fakes.FakeBase`) moving a unicycle plant,
 bearing frames of a 100-landmark paper-scale world (10-30 m) measured at every cycle
 with 0.2 deg noise and 30 % wrong matches (the initial and target views are clean, so
-about 30 % of the 100 triplets are outliers), `firmware_py.tensor.estimate_tensor`
+about 30 % of the 100 triplets are outliers), `firmware_py.core.tensor.estimate_tensor`
 (RANSAC) on every frame, the real `HomingController` (paper pose 1, tau = 100 s), the
 supervisor (estimate-quality hold disabled so that every run lasts the whole duration),
 and a threaded run record in a temporary directory.
@@ -34,12 +34,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np  # noqa: E402
 
 from drivers.fakes import FakeBase, SensorBearingSource  # noqa: E402
-from firmware_py.clock import MonotonicClock  # noqa: E402
-from firmware_py.control import ControllerConfig, HomingController  # noqa: E402
-from firmware_py.loop import FirmwareLoop, LoopConfig, make_estimator  # noqa: E402
-from firmware_py.records import RunRecord  # noqa: E402
-from firmware_py.supervisor import RobotConfig, Supervisor, SupervisorConfig  # noqa: E402
-from firmware_py.tensor import EstimationConfig  # noqa: E402
+from firmware_py.app.config import Tt1dConfig  # noqa: E402
+from firmware_py.app.wiring import Transport, build_loop  # noqa: E402
+from firmware_py.core.clock import MonotonicClock  # noqa: E402
+from firmware_py.runtime.loop import LoopConfig  # noqa: E402
+from firmware_py.runtime.records import RunRecord  # noqa: E402
+from firmware_py.runtime.supervisor import SupervisorConfig  # noqa: E402
 from hil_sim.plant import Unicycle  # noqa: E402
 from hil_sim.sensor import BearingSensor, SensorConfig  # noqa: E402
 from hil_sim.world import PAPER_SCENE, LandmarkWorld  # noqa: E402
@@ -76,17 +76,14 @@ def run(duration: float, rate: float, spin_ms: float, seed: int = 0, record: boo
     # timing, not homing, is measured: the run must last the whole duration, so the
     # estimate-quality hold is disabled (an untrustworthy estimate still gives a zero
     # command through the controller, and estimation runs on every frame regardless)
-    supervisor = Supervisor(RobotConfig(), SupervisorConfig(
-        max_run_time=duration + 10.0, estimate_timeout=duration + 10.0, max_hold_time=None),
-        max_frame_age=cfg.max_frame_age)
-    controller = HomingController(ControllerConfig())
+    supervisor = SupervisorConfig(max_run_time=duration + 10.0,
+                                  estimate_timeout=duration + 10.0, max_hold_time=None)
     tmp = tempfile.TemporaryDirectory(prefix="tt1d-bench-loop-")
-    rec = RunRecord.create(tmp.name, {"bench": "loop"}) if record else None
-    loop = FirmwareLoop(config=cfg, supervisor=supervisor, controller=controller, driver=base,
-                        source=source, target=target, clock=clock,
-                        estimator=make_estimator(EstimationConfig(),
-                                                 np.random.default_rng(ss[2])),
-                        record=rec)
+    rec = RunRecord.create(tmp.name, {"bench": "loop"}) if record else False
+    transport = Transport(driver=base, source=source, target=target,
+                          rng=np.random.default_rng(ss[2]))
+    loop = build_loop(Tt1dConfig(loop=cfg, supervisor=supervisor), clock=clock,
+                      transport=transport, record=rec).loop
     n = int(round(duration * rate))
     res = loop.run(max_cycles=n)
     t = res.timing

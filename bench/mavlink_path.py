@@ -6,7 +6,7 @@ Two measurements (all times on the system-wide CLOCK_MONOTONIC, shared by proces
   the SET_POSITION_TARGET_LOCAL_NED received by the simulated vehicle process
   (`hil_sim.mavlink_vehicle`, matched by MAVLink sequence number).
 * ``loop``: the full path. The vehicle process publishes bearing frames
-  (drivers.bearing_udp) at 50 Hz; this process runs `firmware_py.loop.FirmwareLoop` at
+  (drivers.bearing_udp) at 50 Hz; this process runs `firmware_py.runtime.loop.FirmwareLoop` at
   50 Hz (estimate -> controller -> supervisor -> driver). For each frame, the first
   SET_POSITION_TARGET sent from a cycle that consumed it: frame sent by the vehicle ->
   setpoint received by the vehicle ("frame_to_wire"; includes the wait for the next loop
@@ -136,11 +136,9 @@ def bench_driver(seconds: float, rate: float) -> dict:
 
 def bench_loop(seconds: float, rate: float) -> dict:
     from drivers.bearing_udp import BearingUdpConfig, BearingUdpSource
-    from firmware_py.clock import MonotonicClock
-    from firmware_py.config import Tt1dConfig
-    from firmware_py.control import HomingController
-    from firmware_py.loop import FirmwareLoop, make_estimator
-    from firmware_py.supervisor import Supervisor
+    from firmware_py.app.config import Tt1dConfig
+    from firmware_py.app.wiring import Transport, build_loop
+    from firmware_py.core.clock import MonotonicClock
     from hil_sim.mavlink_vehicle import simulated_scene
 
     cfg = Tt1dConfig()
@@ -156,12 +154,10 @@ def bench_loop(seconds: float, rate: float) -> dict:
                              "--bearing-noise-deg", "0.05")
         drv = MavlinkRoverDriver(MavlinkTransportConfig(connection=f"udpin:127.0.0.1:{port}"))
         drv.open()
-        loop = FirmwareLoop(config=loop_cfg,
-                            supervisor=Supervisor(cfg.robot, cfg.supervisor,
-                                                  max_frame_age=loop_cfg.max_frame_age),
-                            controller=HomingController(cfg.controller), driver=drv,
-                            source=source, target=target, clock=clock,
-                            estimator=make_estimator(cfg.estimation, np.random.default_rng(0)))
+        transport = Transport(driver=drv, source=source, target=target,
+                              rng=np.random.default_rng(0))
+        loop = build_loop(Tt1dConfig(loop=loop_cfg), clock=clock, transport=transport,
+                          record=False).loop
         # (frame seq, frame arrival on our clock, send call, send done, mavlink seq); the
         # vehicle often reads the datagram before the send call has returned, so the wire
         # is matched from the call's start

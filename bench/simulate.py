@@ -23,9 +23,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np  # noqa: E402
 
-from firmware_py.control import ControllerConfig  # noqa: E402
-from hil_sim.offline import (PAPER_POSES, SimulationConfig, run,  # noqa: E402
-                                    spread_poses)
+from firmware_py.core.control import ControllerConfig  # noqa: E402
+from hil_sim.offline import PAPER_POSES, SimulationConfig, run, spread_poses  # noqa: E402
 
 
 def rad(p):

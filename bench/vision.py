@@ -25,9 +25,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from firmware_py.views import form_triplets  # noqa: E402
-from firmware_py.vision import CameraConfig, CameraModel, Frontend, FrontendConfig  # noqa: E402
-from hil_sim.render import RenderConfig, Renderer, SceneConfig  # noqa: E402
+from firmware_py.core.views import form_triplets  # noqa: E402
+from firmware_py.vision.camera_model import CameraConfig, CameraModel
+from firmware_py.vision.frontend import Frontend
+from firmware_py.vision.frontend_config import FrontendConfig
+from hil_sim.render import Renderer
+from hil_sim.render_config import RenderConfig, SceneConfig
 
 
 def _pct(values, q) -> float:

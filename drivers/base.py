@@ -1,6 +1,6 @@
 """Small, typed interfaces between the firmware loop and the outside world.
 
-Two kinds of driver plug into the loop (`firmware_py.loop`):
+Two kinds of driver plug into the loop (`firmware_py.runtime.loop`):
 
 * a `BearingSource` hands the loop the newest `BearingFrame` (bearings of
   identified scene features in the current view, with a capture time stamp);
@@ -19,66 +19,11 @@ import abc
 import math
 from dataclasses import dataclass, field
 
-import numpy as np
-
-from firmware_py.angles import wrap_array
+from firmware_py.core.frames import BearingFrame
 
 
 class DriverError(RuntimeError):
     """A driver cannot do what it was asked (bus down, peer refused, bad config)."""
-
-
-class BadFrameError(ValueError):
-    """Outside data (a bearing frame, a bus message) is malformed."""
-
-
-@dataclass(frozen=True)
-class BearingFrame:
-    """Bearings of identified features in one view.
-
-    ids:      feature identities (int64), unique within the frame; the same id in
-              the target view, the initial view and the current view is the same
-              scene feature (a landmark id, or a target-keypoint index).
-    bearings: rad, measured from the camera's forward axis toward body +x
-              (NOTES §1: theta = atan2(x_c, z_c)), wrapped into (-pi, pi].
-    stamp:    capture time, s, on the clock of the loop that consumes the frame.
-    seq:      source sequence number (monotonic per source).
-    """
-
-    ids: np.ndarray
-    bearings: np.ndarray
-    stamp: float
-    seq: int = 0
-
-    @staticmethod
-    def create(ids, bearings, stamp: float, seq: int = 0) -> "BearingFrame":
-        """Validate outside data and build a frame; raises `BadFrameError`.
-
-        Features with a non-finite bearing are dropped (a dropout), duplicate ids
-        and mismatched lengths are errors, bearings are wrapped into (-pi, pi].
-        """
-        try:
-            ids_arr = np.asarray(ids, dtype=np.int64).reshape(-1)
-            brg = np.asarray(bearings, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError) as exc:
-            raise BadFrameError(f"bearing frame is not numeric: {exc}") from None
-        if ids_arr.shape != brg.shape:
-            raise BadFrameError(
-                f"bearing frame has {ids_arr.size} ids but {brg.size} bearings"
-            )
-        if not isinstance(stamp, (int, float)) or not math.isfinite(stamp):
-            raise BadFrameError(f"bearing frame stamp is not a finite time: {stamp!r}")
-        if np.unique(ids_arr).size != ids_arr.size:
-            raise BadFrameError("bearing frame has duplicate feature ids")
-        keep = np.isfinite(brg)
-        ids_arr, brg = ids_arr[keep], brg[keep]
-        brg = wrap_array(brg)
-        ids_arr.setflags(write=False)
-        brg.setflags(write=False)
-        return BearingFrame(ids=ids_arr, bearings=brg, stamp=float(stamp), seq=int(seq))
-
-    def __len__(self) -> int:
-        return int(self.ids.size)
 
 
 class BearingSource(abc.ABC):

@@ -32,7 +32,8 @@ from collections.abc import Callable
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from drivers.base import BadFrameError, BearingFrame, BearingSource
+from drivers.base import BearingSource
+from firmware_py.core.frames import BadFrameError, BearingFrame
 
 MAGIC = b"TT1B"
 VERSION = 1

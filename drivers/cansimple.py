@@ -7,7 +7,7 @@ and all encoding/decoding goes through cantools.
 
 Units: velocities in motor rev/s, positions in motor rev, torque in Nm.
 
-Outside data never raises anything but `CanSimpleError` (a `drivers.base.BadFrameError`)
+Outside data never raises anything but `CanSimpleError` (a `firmware_py.core.frames.BadFrameError`)
 from `decode`; its ``reason`` (one of `GARBAGE_REASONS`) lets callers count garbage by kind.
 """
 
@@ -18,15 +18,15 @@ import functools
 import math
 import struct
 from dataclasses import dataclass
-from pathlib import Path
 
 import can
 import cantools
 
-from drivers.base import BadFrameError
+from firmware_py.core.frames import BadFrameError
+from firmware_py.data import data_file
 
-#: The DBC file with the CANSimple subset (frame ids = cmd ids).
-DBC_PATH = Path(__file__).resolve().parent.parent / "config" / "odrive-cansimple.dbc"
+#: The bundled DBC file with the CANSimple subset (frame ids = cmd ids).
+DBC_FILE = "odrive-cansimple.dbc"
 
 MAX_NODE_ID = 0x3F
 MAX_CMD_ID = 0x1F
@@ -134,7 +134,8 @@ class CanSimpleMessage:
 @functools.lru_cache(maxsize=1)
 def database() -> cantools.database.can.Database:
     """The CANSimple DBC database (loaded once)."""
-    return cantools.database.load_file(str(DBC_PATH))
+    return cantools.database.load_string(data_file(DBC_FILE).read_text(encoding="utf-8"),
+                                         database_format="dbc")
 
 
 def _message(cmd: Cmd):

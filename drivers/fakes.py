@@ -20,7 +20,8 @@ import math
 import threading
 from collections.abc import Callable
 
-from drivers.base import BaseDriver, BaseFeedback, BearingFrame, BearingSource, DriverError
+from drivers.base import BaseDriver, BaseFeedback, BearingSource, DriverError
+from firmware_py.core.frames import BearingFrame
 
 
 class FakeBase(BaseDriver):

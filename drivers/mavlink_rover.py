@@ -38,7 +38,7 @@ from typing import Callable
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from drivers.base import BaseDriver, BaseFeedback, DriverError
-from firmware_py.angles import wrap
+from firmware_py.core.angles import wrap
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402  (MAVLINK20 must be set before the import)

@@ -1,10 +1,10 @@
 """Base driver for a differential-drive base with two ODrive axes on CAN (CANSimple).
 
 One axis per wheel (node ids configurable). Encodings: `drivers.cansimple` (the DBC).
-Conversions (v, w) <-> wheel rev/s: `firmware_py.kinematics`, with the robot geometry
+Conversions (v, w) <-> wheel rev/s: `firmware_py.core.kinematics`, with the robot geometry
 passed in (``wheel_radius``, ``wheel_separation``, ``gear_ratio`` and the per-wheel
 direction signs ``left_wheel_direction`` / ``right_wheel_direction``, e.g. a
-`firmware_py.supervisor.RobotConfig`).
+`firmware_py.core.robot.RobotConfig`).
 
 Non-blocking state machine, advanced only by `arm` and `poll` (times: the loop clock, s):
 
@@ -48,7 +48,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from drivers import cansimple as cs
 from drivers.base import BaseDriver, BaseFeedback, DriverError
-from firmware_py.kinematics import body_velocity, wheel_speeds
+from firmware_py.core.kinematics import body_velocity, wheel_speeds
 
 
 class CanTransportConfig(BaseModel):

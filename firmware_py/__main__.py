@@ -1,5 +1,7 @@
+"""``python -m firmware_py``: the `tt1d` command."""
+
 import sys
 
-from firmware_py.cli import main
+from firmware_py.app.cli import main
 
 sys.exit(main())

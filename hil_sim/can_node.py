@@ -4,8 +4,8 @@
 advanced explicitly (`advance(now)` steps both `hil_sim.odrive_axis.OdriveAxis` models
 and the `hil_sim.plant.Unicycle`, and returns the frames due: heartbeats every
 ``heartbeat_period``, encoder estimates every ``encoder_period``). Wheel speeds become
-(v, w) through `firmware_py.kinematics.body_velocity` with the robot geometry and wheel
-directions of `firmware_py.supervisor.RobotConfig`. Garbage frames for our node ids
+(v, w) through `firmware_py.core.kinematics.body_velocity` with the robot geometry and wheel
+directions of `firmware_py.core.robot.RobotConfig`. Garbage frames for our node ids
 (wrong DLC, unknown cmd ids, NaN floats) are counted and ignored.
 
 `main` is the process (``python -m hil_sim.can_node``): it optionally serves the bus
@@ -40,8 +40,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from drivers import cansimple as cs
 from drivers.bearing_udp import BearingUdpSender
 from drivers.odrive_can import CanTransportConfig, make_bus
-from firmware_py.kinematics import body_velocity
-from firmware_py.supervisor import RobotConfig
+from firmware_py.core.kinematics import body_velocity
+from firmware_py.core.robot import RobotConfig
 from hil_sim.odrive_axis import AxisConfig, OdriveAxis
 from hil_sim.plant import PlantConfig, Unicycle
 from hil_sim.sensor import BearingSensor, SensorConfig
@@ -263,7 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="print 'STATUS {ground truth}' lines at this many Hz (wall; 0: off)")
     p.add_argument("--target-view", type=Path,
                    help="write the target view (measured at the origin, heading 0; no "
-                        "outliers) as a firmware_py.config target view JSON file")
+                        "outliers) as a firmware_py.app.config target view JSON file")
     return p
 
 
@@ -351,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
     world = LandmarkWorld.random(world_rng, cfg.world, path=[(x0, z0), (0.0, 0.0)])
     sensor = BearingSensor(world, cfg.sensor, rng=sensor_rng)
     if args.target_view is not None:
-        from firmware_py.config import save_target_view
+        from firmware_py.vision.target_view import save_target_view
         save_target_view(args.target_view, sensor.measure((0.0, 0.0, 0.0), outliers=False))
     sender = (BearingUdpSender(ncfg.bearing_host, ncfg.bearing_port)
               if ncfg.bearing_port is not None and ncfg.bearing_rate > 0 else None)

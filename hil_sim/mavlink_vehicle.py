@@ -631,7 +631,7 @@ def main(argv=None) -> int:
         else:
             sensor, target = simulated_scene(seed, args.bearing_noise_deg)
         if args.target_view:
-            from firmware_py.config import save_target_view
+            from firmware_py.vision.target_view import save_target_view
 
             save_target_view(args.target_view, target)
     if args.bearings_out:

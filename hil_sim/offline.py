@@ -24,10 +24,15 @@ from typing import Literal, Protocol
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from firmware_py.tensor import (EstimationConfig, TensorError, TensorEstimate,
-                                metric_tensor, normalize)
-from firmware_py.estimator import OnlineEstimator
-from firmware_py.views import form_triplets
+from firmware_py.core.estimator import OnlineEstimator
+from firmware_py.core.tensor import (
+    EstimationConfig,
+    TensorError,
+    TensorEstimate,
+    metric_tensor,
+    normalize,
+)
+from firmware_py.core.views import form_triplets
 from hil_sim.plant import PlantConfig, Unicycle, wrap_angle
 from hil_sim.sensor import BearingSensor, SensorConfig
 from hil_sim.world import PAPER_SCENE, LandmarkWorld, WorldConfig
@@ -65,7 +70,7 @@ class SimulationConfig(BaseModel):
 
 
 class Controller(Protocol):
-    """What the runner needs (firmware_py.control.HomingController)."""
+    """What the runner needs (firmware_py.core.control.HomingController)."""
 
     def step(self, t: float, estimate: TensorEstimate | None): ...
 
@@ -205,7 +210,7 @@ def _diag_value(value) -> float:
 
 def make_controller(controller_config, initial_pose):
     """A `HomingController` for the config; phi1 (rad) is passed only in phi1_mode "known"."""
-    from firmware_py.control import HomingController
+    from firmware_py.core.control import HomingController
     phi1 = float(initial_pose[2]) if controller_config.phi1_mode == "known" else None
     return HomingController(controller_config, phi1=phi1)
 
@@ -216,7 +221,7 @@ def run(initial_pose, controller_config=None, config: SimulationConfig | None = 
         ) -> SimulationResult:
     """Simulate one homing run from initial_pose (x m, z m, phi rad) to the origin.
 
-    controller_config: `firmware_py.control.ControllerConfig` (default: its defaults);
+    controller_config: `firmware_py.core.control.ControllerConfig` (default: its defaults);
     `controller` overrides the controller built from it (any object with `step`).
     record=False skips the per-cycle trace (faster; the summary is the same).
     """
@@ -231,7 +236,7 @@ def run(initial_pose, controller_config=None, config: SimulationConfig | None = 
         raise ValueError("initial position coincides with the target")
     if controller is None:
         if controller_config is None:
-            from firmware_py.control import ControllerConfig
+            from firmware_py.core.control import ControllerConfig
             controller_config = ControllerConfig()
         controller = make_controller(controller_config, c1)
     strategy = str(getattr(controller_config, "strategy", "custom"))
@@ -337,7 +342,7 @@ def _is_bounded(out, diag: dict) -> bool:
         law = diag.get("law")
     if isinstance(law, str):
         return law == "bounded"
-    return _diag_value(law) == 4.0   # firmware_py.control.LAW_CODES["bounded"]
+    return _diag_value(law) == 4.0   # firmware_py.core.control.LAW_CODES["bounded"]
 
 
 def _trace(rec: dict) -> Trace:

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from firmware_py.angles import wrap
+from firmware_py.core.angles import wrap
 
 
 class PlantConfig(BaseModel):
@@ -53,7 +53,7 @@ def _finite(name: str, value) -> float:
     return f
 
 
-wrap_angle = wrap   # re-exported: the one home is firmware_py.angles
+wrap_angle = wrap   # re-exported: the one home is firmware_py.core.angles
 
 
 def arc_step(pose, v: float, w: float, dt: float) -> tuple[float, float, float]:

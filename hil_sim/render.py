@@ -32,45 +32,9 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from firmware_py.vision.camera_model import CameraConfig, CameraModel, wrap_angle
-
-
-class RenderConfig(BaseModel):
-    """Rendered-camera parameters (YAML section ``render``).
-
-    camera_height:  height of the camera centre above the floor, m.
-    elevation_min, elevation_max: elevation range mapped on the ring / the rows, rad.
-    elevation_outward: omni: elevation grows with the radius (else shrinks).
-    azimuth_samples: size of the azimuth table cast per render (angular step 2 pi / n).
-    texture_resolution: texels per metre of object surface.
-    floor_level, sky_level, outside_level: grey levels (0..255) of floor, sky, unused.
-    noise_std:      Gaussian pixel noise, grey levels.
-    blur_sigma:     Gaussian blur, px (0: none).
-    exposure_gain:  (min, max) range of a random multiplicative exposure per frame.
-    exposure_offset: (min, max) range of a random additive offset, grey levels.
-    frame_rate_hz:  frames per second of the rendered camera (`RenderedCamera`), on the
-                    loop's clock. Render + front end take about 40 ms per 640x480 frame
-                    on this machine, so real-time HIL runs want <= 10 Hz.
-    """
-
-    model_config = ConfigDict(extra="forbid")
-
-    camera_height: float = Field(0.4, gt=0.0, le=10.0)
-    elevation_min: float = Field(math.radians(-20.0), gt=-math.pi / 2, lt=math.pi / 2)
-    elevation_max: float = Field(math.radians(45.0), gt=-math.pi / 2, lt=math.pi / 2)
-    elevation_outward: bool = True
-    azimuth_samples: int = Field(16384, ge=360, le=1 << 20)
-    texture_resolution: float = Field(120.0, gt=1.0, le=2000.0)
-    floor_level: int = Field(70, ge=0, le=255)
-    sky_level: int = Field(200, ge=0, le=255)
-    outside_level: int = Field(0, ge=0, le=255)
-    noise_std: float = Field(2.0, ge=0.0, le=100.0)
-    blur_sigma: float = Field(0.6, ge=0.0, le=20.0)
-    exposure_gain: tuple[float, float] = (0.85, 1.15)
-    exposure_offset: tuple[float, float] = (-10.0, 10.0)
-    frame_rate_hz: float = Field(10.0, gt=0.0, le=1000.0)
+from hil_sim.render_config import RenderConfig, SceneConfig
 
 
 @dataclass(frozen=True)
@@ -263,6 +227,15 @@ class TexturedWorld:
                 obj[hit] = base + i
                 s_best[hit] = sp[hit] * w.length
         return obj, best, s_best
+
+    @classmethod
+    def from_scene(cls, scene: SceneConfig, resolution: float = 120.0) -> "TexturedWorld":
+        """The room of a `SceneConfig` (seeded), textured at ``resolution`` texels/m."""
+        return cls.room(np.random.default_rng(scene.seed), half_size=scene.half_size,
+                        posts=scene.posts, min_radius=scene.min_radius,
+                        max_radius=scene.max_radius, height=scene.height,
+                        resolution=resolution)
+
 
 
 def _sample(image: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
@@ -488,31 +461,6 @@ class RenderedCamera:
         """Nothing to release."""
 
 
-class SceneConfig(BaseModel):
-    """The rendered world (YAML section ``scene``): a `TexturedWorld.room`.
-
-    seed:       seeds the post positions and all textures.
-    half_size:  half side of the square room of 4 textured walls, m.
-    posts:      number of textured posts; min_radius..max_radius: their distance from the
-                target (the origin), m. height: of walls and posts, m.
-    """
-
-    model_config = ConfigDict(extra="forbid")
-
-    seed: int = Field(1, ge=0)
-    half_size: float = Field(6.0, gt=1.0, le=100.0)
-    posts: int = Field(10, ge=0, le=500)
-    min_radius: float = Field(2.5, gt=0.0)
-    max_radius: float = Field(5.0, gt=0.0)
-    height: float = Field(2.5, gt=0.0, le=50.0)
-
-    def build(self, resolution: float = 120.0) -> TexturedWorld:
-        return TexturedWorld.room(np.random.default_rng(self.seed), half_size=self.half_size,
-                                  posts=self.posts, min_radius=self.min_radius,
-                                  max_radius=self.max_radius, height=self.height,
-                                  resolution=resolution)
-
-
 def teach_rendered(renderer: Renderer, frontend, rng: np.random.Generator | None = None,
                    frames: int = 3, pose=(0.0, 0.0, 0.0)):
     """Teach by showing in the simulator: `frames` rendered frames at `pose` (the target,
@@ -546,11 +494,11 @@ def make_rendered_source(cfg, pose_fn, *, clock, seed=0, target=None,
                          frame_period: float | None = None) -> RenderedSource:
     """The rendered camera of `tt1d hil --camera rendered` and of `build_rendered_loop`.
 
-    cfg:      a validated `firmware_py.config.Tt1dConfig` (or None): its sections
+    cfg:      a validated `firmware_py.app.config.Tt1dConfig` (or None): its sections
               ``camera``, ``vision``, ``render``, ``scene`` are used unless overridden by
               the keyword arguments of the same meaning (`frontend` = ``vision``).
     pose_fn:  () -> (x, z, phi) true pose (m, m, rad) or None while unknown.
-    clock:    the loop's clock (an object with ``now()``, e.g. `firmware_py.clock`); frames
+    clock:    the loop's clock (an object with ``now()``, e.g. `firmware_py.core.clock`); frames
               are stamped with it and rendered at most every `frame_period` s on it
               (default 1 / ``render.frame_rate_hz``).
     seed:     an int or `numpy.random.SeedSequence`: seeds the sensor effects (and the
@@ -572,7 +520,8 @@ def make_rendered_source(cfg, pose_fn, *, clock, seed=0, target=None,
     scene_cfg = section(scene, "scene", SceneConfig())
     front_cfg = section(frontend, "vision", None)
     cam = CameraModel(cam_cfg)
-    renderer = Renderer(scene_cfg.build(render_cfg.texture_resolution), cam, render_cfg)
+    renderer = Renderer(TexturedWorld.from_scene(scene_cfg, render_cfg.texture_resolution), cam,
+                        render_cfg)
     rng = np.random.default_rng(seed)
     front = Frontend(cam, None, front_cfg)
     if target is None:
@@ -581,55 +530,3 @@ def make_rendered_source(cfg, pose_fn, *, clock, seed=0, target=None,
     period = 1.0 / render_cfg.frame_rate_hz if frame_period is None else float(frame_period)
     grabber = RenderedCamera(renderer, pose_fn, rng=rng, clock=clock.now, period=period)
     return RenderedSource(VisionBearingSource(grabber, front), target, grabber, renderer)
-
-
-@dataclass
-class RenderedHil:
-    """A firmware loop whose bearings come from rendered images (see `build_rendered_loop`)."""
-
-    loop: object              # firmware_py.loop.FirmwareLoop
-    plant: object             # hil_sim.plant.Unicycle
-    base: object              # drivers.fakes.FakeBase
-    source: object            # firmware_py.vision.frontend.VisionBearingSource
-    renderer: Renderer
-    target: object            # firmware_py.vision.target_view.TargetView
-
-
-def build_rendered_loop(cfg, initial_pose, *, clock, scene: SceneConfig | None = None,
-                        camera: CameraConfig | None = None, render: RenderConfig | None = None,
-                        frontend=None, target=None, frame_period: float | None = None,
-                        seed: int = 0, grabber=None, record=None) -> RenderedHil:
-    """The full image path in the simulator: plant -> rendered image -> front end ->
-    triplets -> estimator -> controller -> supervisor -> FakeBase driving the plant.
-
-    cfg: a validated `firmware_py.config.Tt1dConfig` (robot, controller, estimation, loop,
-    supervisor, the sim transport's plant / arm_polls, and the vision sections camera,
-    vision, render, scene unless overridden by the keyword arguments); initial_pose (x m,
-    z m, phi rad). Without `target`, the target is taught at the origin from 3 rendered
-    frames (teach by showing). `frame_period` (s, default 1 / render.frame_rate_hz) is the
-    camera period on `clock`. `grabber` replaces the rendered camera (bad-camera tests);
-    `record`: an optional `firmware_py.records.RunRecord` for the loop."""
-    from drivers.fakes import FakeBase
-    from firmware_py.control import HomingController
-    from firmware_py.loop import FirmwareLoop, make_estimator
-    from firmware_py.supervisor import Supervisor
-    from hil_sim.plant import Unicycle
-
-    render_ss, est_ss = np.random.SeedSequence(int(seed)).spawn(2)
-    t = cfg.transport
-    plant = Unicycle(tuple(float(p) for p in initial_pose), getattr(t, "plant", None))
-    rendered = make_rendered_source(cfg, lambda: plant.pose, clock=clock, seed=render_ss,
-                                    target=target, scene=scene, camera=camera, render=render,
-                                    frontend=frontend, frame_period=frame_period)
-    source = rendered.source
-    if grabber is not None:
-        source = type(source)(grabber, source.frontend)
-    base = FakeBase(arm_polls=getattr(t, "arm_polls", 3), plant=plant)
-    phi1 = float(initial_pose[2]) if cfg.controller.phi1_mode == "known" else None
-    loop = FirmwareLoop(
-        config=cfg.loop,
-        supervisor=Supervisor(cfg.robot, cfg.supervisor, max_frame_age=cfg.loop.max_frame_age),
-        controller=HomingController(cfg.controller, phi1=phi1), driver=base, source=source,
-        target=source.target_frame, clock=clock, record=record,
-        estimator=make_estimator(cfg.estimation, np.random.default_rng(est_ss)))
-    return RenderedHil(loop, plant, base, source, rendered.renderer, rendered.target)

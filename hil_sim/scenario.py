@@ -12,7 +12,7 @@ gets the transport, the time scale, the estimator seed and the taught target vie
 the simulator measures at the origin; it never sees the world or the true pose.
 
 Time: ``time_scale`` simulated seconds per wall second, honoured by both processes (the
-simulator's plant clock and the loop's `firmware_py.clock.ScaledClock`). Every time in
+simulator's plant clock and the loop's `firmware_py.core.clock.ScaledClock`). Every time in
 a scenario (``inject.*_at``, ``settle_time``) is simulated time, except
 ``max_wall_time`` (wall seconds: the harness's own bound).
 """
@@ -23,16 +23,18 @@ import math
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from firmware_py.core.schema import ConfigError, read_yaml, validate
+from firmware_py.data import data_file
 from hil_sim.odrive_axis import AxisConfig
 from hil_sim.plant import PlantConfig, wrap_angle
-from hil_sim.render import RenderConfig, SceneConfig
+from hil_sim.render_config import RenderConfig, SceneConfig
 from hil_sim.sensor import SensorConfig
 from hil_sim.world import ROOM_SCENE, WorldConfig
 
-#: Directory of the bundled scenario files.
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "config" / "scenarios"
+#: The bundled scenario files (package data, ``firmware_py.data``).
+SCENARIO_DIR = data_file("scenarios")
 #: Highest time scale of ``camera: rendered``: render + front end take 50-200 ms of wall
 #: time per frame inside the controller's loop cycle (docs/hil.md), i.e. up to
 #: 0.4 simulated s at scale 2 against the base's 0.5 s command watchdog.
@@ -42,13 +44,8 @@ POSITION_TOLERANCE_M = 0.03
 HEADING_TOLERANCE_DEG = 1.0
 
 
-class ScenarioError(ValueError):
+class ScenarioError(ConfigError, ValueError):
     """A scenario that cannot be used; ``problems``: one line per problem."""
-
-    def __init__(self, source: str, problems: list[str]):
-        self.source = str(source)
-        self.problems = list(problems)
-        super().__init__("\n".join(f"{self.source}: {p}" for p in self.problems))
 
 
 class Injection(BaseModel):
@@ -188,46 +185,20 @@ class Scenario(BaseModel):
         return self.model_dump(mode="json")
 
 
-def _format(exc: ValidationError) -> list[str]:
-    lines = []
-    for err in exc.errors(include_url=False):
-        path = ".".join(str(p) for p in err["loc"]) or "(top level)"
-        msg = err["msg"]
-        for prefix in ("Value error, ", "Assertion failed, "):
-            msg = msg[len(prefix):] if msg.startswith(prefix) else msg
-        if err["type"] == "extra_forbidden":
-            lines.append(f"{path}: unknown key")
-        else:
-            lines.append(f"{path}: {msg} (got {err.get('input')!r})")
-    return lines
-
-
 def validate_scenario(data, source: str = "<scenario>") -> Scenario:
     """Mapping -> Scenario; raises ScenarioError with one line per problem."""
-    if not isinstance(data, dict):
-        raise ScenarioError(source, [f"(top level): must be a mapping, got "
-                                     f"{type(data).__name__}"])
-    try:
-        return Scenario.model_validate(data)
-    except ValidationError as exc:
-        raise ScenarioError(source, _format(exc)) from None
+    return validate(Scenario, data, source, ScenarioError)
 
 
 def load_scenario(path) -> Scenario:
     """A scenario YAML file -> Scenario (``controller_config`` resolved against the file's
     directory). Raises ScenarioError (unreadable file, YAML syntax with line and column,
     duplicate or unknown keys, bad values)."""
-    from firmware_py.config import ConfigError, parse_yaml
-
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(str(p), [f"cannot read the file: {exc}"]) from None
-    try:
-        data = parse_yaml(text, str(p))
+        data = read_yaml(p)
     except ConfigError as exc:
-        raise ScenarioError(str(p), exc.problems) from None
+        raise ScenarioError(exc.source, exc.problems) from None
     sc = validate_scenario(data, str(p))
     if sc.controller_config is not None and not Path(sc.controller_config).is_absolute():
         sc = sc.model_copy(update={

@@ -1,6 +1,6 @@
 """A bearing sensor: an omnidirectional camera that sees the landmarks of a
 `LandmarkWorld` and reports their bearings (NOTES §1: theta = atan2(x_c, z_c), rad)
-as a `drivers.base.BearingFrame` whose ids are the landmark ids.
+as a `firmware_py.core.frames.BearingFrame` whose ids are the landmark ids.
 
 Imperfections, each drawn from the seeded `Generator` given at construction:
 * noise:     zero-mean Gaussian, `noise_deg` standard deviation, on every bearing;
@@ -16,8 +16,8 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from drivers.base import BearingFrame
-from firmware_py.tensor import bearings_of_points
+from firmware_py.core.frames import BearingFrame
+from firmware_py.core.tensor import bearings_of_points
 from hil_sim.world import LandmarkWorld
 
 

@@ -13,10 +13,17 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from drivers.base import BadFrameError, BearingFrame
-from drivers.bearing_udp import (HEADER, MAGIC, MAX_FEATURES, BearingUdpConfig,
-                                 BearingUdpSender, BearingUdpSource, decode_frame,
-                                 encode_frame)
+from drivers.bearing_udp import (
+    HEADER,
+    MAGIC,
+    MAX_FEATURES,
+    BearingUdpConfig,
+    BearingUdpSender,
+    BearingUdpSource,
+    decode_frame,
+    encode_frame,
+)
+from firmware_py.core.frames import BadFrameError, BearingFrame
 
 
 class FakeClock:

@@ -28,7 +28,8 @@ import pytest
 from drivers import cansimple as cs
 from drivers.bearing_udp import BearingUdpConfig, BearingUdpSource
 from drivers.odrive_can import CanTransportConfig, OdriveCanDriver
-from firmware_py.supervisor import RobotConfig
+from firmware_py.core.robot import RobotConfig
+from firmware_py.data import data_file
 
 pytestmark = pytest.mark.hil
 
@@ -175,7 +176,7 @@ def test_startup_drive_stop_and_recording(start_node, driver, tmp_path):
     assert truth["z"] > -1.0 + 0.1  # it moved forward
     assert stats["counters"].get("garbage", 0) == 0
     # the recording: python-can's reader, decodable with the DBC through cantools
-    db = cantools.database.load_file(str(cs.DBC_PATH))
+    db = cantools.database.load_string(data_file(cs.DBC_FILE).read_text(), database_format="dbc")
     msgs = list(can.LogReader(str(rec)))
     assert len(msgs) > 100
     names = set()
@@ -209,7 +210,7 @@ def test_recording_formats(start_node, driver, tmp_path, suffix):
 CONTROLLER = textwrap.dedent("""
     import sys, time, json
     from drivers.odrive_can import CanTransportConfig, OdriveCanDriver
-    from firmware_py.supervisor import RobotConfig
+    from firmware_py.core.robot import RobotConfig
     cfg = CanTransportConfig.model_validate_json(sys.argv[1])
     robot = RobotConfig.model_validate_json(sys.argv[2])
     drv = OdriveCanDriver(cfg, robot)
@@ -347,7 +348,7 @@ def test_garbage_frames_are_counted_and_ignored_without_disturbing_the_loop(star
 
 
 def test_node_publishes_bearing_frames_and_the_target_view(start_node, tmp_path):
-    from firmware_py.config import load_target_view
+    from firmware_py.vision.target_view import load_target_view
 
     src = BearingUdpSource(BearingUdpConfig(port=0))
     try:

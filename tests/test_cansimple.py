@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers import cansimple as cs
-from drivers.base import BadFrameError
+from firmware_py.core.frames import BadFrameError
 
 node_ids = st.integers(0, cs.MAX_NODE_ID)
 f32 = st.floats(allow_nan=False, allow_infinity=False, width=32)

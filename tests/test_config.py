@@ -8,13 +8,19 @@ from pathlib import Path
 
 import pytest
 import yaml
+from test_loop_support import frame
 
 from firmware_py.app.check_config import check_main
+from firmware_py.app.config import (
+    DEFAULT_CONFIG,
+    Tt1dConfig,
+    load_config,
+    resolved,
+    validate_config,
+)
 from firmware_py.app.run import InstanceLock, run_main
-from firmware_py.config import (DEFAULT_CONFIG_PATH, ConfigError, Tt1dConfig, load_config,
-                                load_target_view, parse_yaml, resolved, save_target_view,
-                                validate_config)
-from test_loop_support import frame
+from firmware_py.core.schema import ConfigError, parse_yaml
+from firmware_py.vision.target_view import TargetViewError, load_target_view, save_target_view
 
 ROOT = Path(__file__).resolve().parent.parent
 BAD = sorted((Path(__file__).parent / "bad_configs").glob("*.yaml"))
@@ -67,16 +73,16 @@ def test_shipped_configs_validate(name, tmp_path):
 
 def test_default_is_the_embedded_simulator():
     cfg = load_config(None)
-    assert DEFAULT_CONFIG_PATH.name == "default.yaml"
+    assert DEFAULT_CONFIG == "default.yaml"
     assert cfg.transport.kind == "sim" and cfg.loop.rate_hz == 30.0
 
 
 def test_print_gives_a_resolved_config_that_validates_again(capsys):
-    assert check_main(Args(file=str(DEFAULT_CONFIG_PATH), print=True)) == 0
+    assert check_main(Args(file=str((ROOT / "config" / DEFAULT_CONFIG)), print=True)) == 0
     data = yaml.safe_load(capsys.readouterr().out)
     assert data["robot"]["linear"]["x"]["max_velocity"] == 0.5
     assert "estimation" in data and "threshold_deg" in data["estimation"]
-    assert validate_config(data) == load_config(DEFAULT_CONFIG_PATH)
+    assert validate_config(data) == load_config((ROOT / "config" / DEFAULT_CONFIG))
 
 
 def test_empty_file_means_all_defaults_and_resolved_round_trips():
@@ -99,13 +105,13 @@ def test_target_view_files(tmp_path):
     back = load_target_view(tmp_path / "t.json")
     assert (back.ids == f.ids).all() and (back.bearings == f.bearings).all()
     (tmp_path / "bad.json").write_text('{"ids": [1, 1], "bearings_rad": [0, 1]}')
-    with pytest.raises(ConfigError, match="duplicate"):
+    with pytest.raises(TargetViewError, match="duplicate"):
         load_target_view(tmp_path / "bad.json")
     (tmp_path / "bad2.json").write_text("[1, 2]")
-    with pytest.raises(ConfigError, match="ids"):
+    with pytest.raises(TargetViewError, match="ids"):
         load_target_view(tmp_path / "bad2.json")
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
-    with pytest.raises(ConfigError, match="target view"):
+    with pytest.raises(TargetViewError, match="target view"):
         load_target_view(tmp_path / "bad.npz")
 
 

@@ -1,4 +1,4 @@
-"""Unit tests of firmware_py.control: M from eq. (7), configuration, bad input, phases."""
+"""Unit tests of firmware_py.core.control: M from eq. (7), configuration, bad input, phases."""
 
 from __future__ import annotations
 
@@ -8,9 +8,13 @@ import numpy as np
 import pydantic
 import pytest
 
-from firmware_py.control import ControllerConfig, HomingController, decoupling_matrix
-from firmware_py.tensor import (TensorEstimate, bearings_of_points, estimate_tensor,
-                                metric_tensor)
+from firmware_py.core.control import ControllerConfig, HomingController, decoupling_matrix
+from firmware_py.core.tensor import (
+    TensorEstimate,
+    bearings_of_points,
+    estimate_tensor,
+    metric_tensor,
+)
 
 
 def _fd_output_rates(c1, c2, v, w, h=1e-6):
@@ -122,7 +126,7 @@ def test_phases_of_the_aligned_strategy_and_reset():
 
 
 def _target(c):
-    from firmware_py.tensor import target_in_camera
+    from firmware_py.core.tensor import target_in_camera
     return target_in_camera(c)
 
 

@@ -11,8 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from firmware_py.control import ControllerConfig, HomingController
-from firmware_py.tensor import TensorEstimate, bearings_of_points, metric_tensor
+from firmware_py.core.control import ControllerConfig, HomingController
+from firmware_py.core.tensor import TensorEstimate, bearings_of_points, metric_tensor
 
 PAPER_POSES = [(-8.0, -12.0, -33.69), (-4.0, -14.0, -24.0), (0.0, -10.0, 0.0), (2.0, -19.0, -5.0)]
 

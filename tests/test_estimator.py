@@ -1,4 +1,4 @@
-"""The online estimator (firmware_py.estimator): baseline stage on tensor estimates, the
+"""The online estimator (firmware_py.core.estimator): baseline stage on tensor estimates, the
 switch to resection, what it hands the controller, bad input."""
 
 from __future__ import annotations
@@ -8,10 +8,16 @@ import math
 import numpy as np
 import pytest
 
-from firmware_py.angles import wrap
-from firmware_py.estimator import OnlineEstimator, start_parallax
-from firmware_py.tensor import (EstimationConfig, TensorError, bearings_of_points,
-                                estimate_tensor, metric_tensor, target_in_camera)
+from firmware_py.core.angles import wrap
+from firmware_py.core.estimator import OnlineEstimator, start_parallax
+from firmware_py.core.tensor import (
+    EstimationConfig,
+    TensorError,
+    bearings_of_points,
+    estimate_tensor,
+    metric_tensor,
+    target_in_camera,
+)
 
 C1 = (-0.55, -1.35, math.radians(-35.0))
 D1 = math.hypot(C1[0], C1[1])

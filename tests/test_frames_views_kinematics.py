@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.base import BadFrameError, BearingFrame
-from firmware_py.kinematics import body_velocity, wheel_speeds
-from firmware_py.views import form_triplets
+from firmware_py.core.frames import BadFrameError, BearingFrame
+from firmware_py.core.kinematics import body_velocity, wheel_speeds
+from firmware_py.core.views import form_triplets
 
 
 def test_frame_wraps_bearings_and_drops_non_finite_ones():

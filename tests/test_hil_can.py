@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 
 from firmware_py.app.hil import kernel_can_unavailable
-from firmware_py.records import read_events, read_telemetry
+from firmware_py.runtime.records import read_events, read_telemetry
 
 pytestmark = pytest.mark.hil
 
@@ -46,7 +46,7 @@ class HilRunner:
         self.groups: list[int] = []
 
     def __call__(self, *args: str, timeout: float = RUN_TIMEOUT):
-        cmd = [sys.executable, "-m", "firmware_py.cli", "hil", "--json",
+        cmd = [sys.executable, "-m", "firmware_py.app.cli", "hil", "--json",
                "--run-root", str(self.tmp / "runs"), "--time-scale", str(TIME_SCALE),
                "--max-wall-time", str(timeout - 10.0), *args]
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -230,7 +230,7 @@ def test_bus_lost_fault_is_one_readable_line_without_python_cans_traceback():
     import can
 
     from drivers.odrive_can import CanTransportConfig, OdriveCanDriver
-    from firmware_py.supervisor import RobotConfig
+    from firmware_py.core.robot import RobotConfig
 
     class ResetBus(can.BusABC):
         def __init__(self):

@@ -20,9 +20,7 @@ import sys
 from pathlib import Path
 
 import pytest
-
-from test_hil_can import (POSES, ROOT, SCENARIOS, TIME_SCALE, HilRunner, _zero_after,
-                          describe)
+from test_hil_can import POSES, ROOT, SCENARIOS, TIME_SCALE, HilRunner, _zero_after, describe
 
 pytestmark = pytest.mark.hil
 
@@ -133,7 +131,7 @@ def test_vehicle_refuses_a_bad_scenario_or_time_scale_with_exit_2(tmp_path):
 
 
 def test_vehicle_writes_the_target_view_of_the_scenario_scene(tmp_path):
-    from firmware_py.config import load_target_view
+    from firmware_py.vision.target_view import load_target_view
     from hil_sim.mavlink_vehicle import simulated_scene
     from hil_sim.scenario import load_scenario
 

@@ -11,20 +11,29 @@ import time
 
 import pytest
 import yaml
+from test_loop_support import Rig, ScriptedController
 
 from drivers.fakes import FakeBase
 from firmware_py.app import hil
-from firmware_py.config import ConfigError, validate_config
-from firmware_py.phases import Phase
+from firmware_py.app.config import validate_config
+from firmware_py.core.schema import ConfigError
+from firmware_py.runtime.phases import Phase
 from hil_sim.can_node import NodeFileConfig
-from hil_sim.scenario import (SCENARIO_DIR, Scenario, ScenarioError, load_scenario,
-                              node_config, pose_error, validate_scenario)
-from test_loop_support import Rig, ScriptedController
+from hil_sim.scenario import (
+    SCENARIO_DIR,
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    node_config,
+    pose_error,
+    validate_scenario,
+)
 
 
 # ----------------------------------------------------------------------------- scenarios
 def test_bundled_scenarios_load_and_room_is_the_embedded_default():
-    files = sorted(SCENARIO_DIR.glob("*.yaml"))
+    files = sorted((f for f in SCENARIO_DIR.iterdir() if f.name.endswith(".yaml")),
+                   key=lambda f: f.name)
     assert len(files) >= 7
     for f in files:
         load_scenario(f)
@@ -39,7 +48,7 @@ def test_bundled_scenarios_load_and_room_is_the_embedded_default():
 @pytest.mark.parametrize("text, expect", [
     ("wrld: {}\n", "wrld: unknown key"),
     ("initial: [0, 0, 10]\n", "initial: initial position coincides with the target"),
-    ("initial: [1, 2]\n", "initial.2: field required"),
+    ("initial: [1, 2]\n", "initial[2]: value is missing"),
     ("initial: [1, .nan, 0]\n", "initial: initial must be finite"),
     ("time_scale: 0\n", "time_scale: input should be greater than 0"),
     ("time_scale: 50\n", "time_scale: input should be less than or equal to 20"),
@@ -205,8 +214,14 @@ def test_truth_pose_stream_round_trip_bad_packets_order_and_timeout():
     import socket
     import struct
 
-    from hil_sim.truth_udp import (PACKET, BadTruthPacket, TruthPoseReceiver,
-                                   TruthPoseSender, decode_pose, encode_pose)
+    from hil_sim.truth_udp import (
+        PACKET,
+        BadTruthPacket,
+        TruthPoseReceiver,
+        TruthPoseSender,
+        decode_pose,
+        encode_pose,
+    )
 
     data = encode_pose(7, 12.5, (0.25, -1.5, -0.3))
     assert len(data) == PACKET.size == 44 and data[:4] == b"TT1T"
@@ -415,8 +430,12 @@ def test_readme_main_command_is_bare_tt1d_hil_on_the_embedded_default(tmp_path):
 
 
 def test_truth_stream_addresses_are_loopback_only_and_rates_positive():
-    from hil_sim.truth_udp import (TruthPoseReceiver, TruthPoseSender, loopback_address,
-                                   positive_rate)
+    from hil_sim.truth_udp import (
+        TruthPoseReceiver,
+        TruthPoseSender,
+        loopback_address,
+        positive_rate,
+    )
     assert loopback_address("127.0.0.1:5000") == ("127.0.0.1", 5000)
     assert loopback_address(":5001") == ("127.0.0.1", 5001)
     for bad in ["10.0.0.1:5000", "0.0.0.0:5000", "127.0.0.1", "127.0.0.1:x", "127.0.0.1:0",

@@ -11,8 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from firmware_py.control import ControllerConfig
-from firmware_py.tensor import EstimationConfig
+from firmware_py.core.control import ControllerConfig
+from firmware_py.core.tensor import EstimationConfig
 from hil_sim.offline import PAPER_POSES, SimulationConfig, run
 from hil_sim.sensor import SensorConfig
 from hil_sim.world import PAPER_SCENE, ROOM_SCENE

@@ -7,14 +7,14 @@ import math
 
 import numpy as np
 import pytest
+from test_loop_support import Rig, ScriptedController, frame
 
 from drivers.fakes import FakeBase, QueueBearingSource, SensorBearingSource
-from firmware_py.clock import MonotonicClock, ScaledClock, SimClock
-from firmware_py.loop import FirmwareLoop, LoopConfig, TimingStats
-from firmware_py.phases import Phase, PhaseError, PhaseMachine, controller_phase
-from firmware_py.records import RunRecord, read_events, read_telemetry
-from firmware_py.supervisor import Supervisor
-from test_loop_support import Rig, ScriptedController, frame
+from firmware_py.core.clock import MonotonicClock, ScaledClock, SimClock
+from firmware_py.runtime.loop import FirmwareLoop, LoopConfig, TimingStats
+from firmware_py.runtime.phases import Phase, PhaseError, PhaseMachine, controller_phase
+from firmware_py.runtime.records import RunRecord, read_events, read_telemetry
+from firmware_py.runtime.supervisor import Supervisor
 
 FULL = [(0.0, "bootstrap"), (1.0, "align"), (2.0, "position"), (3.0, "orientation")]
 
@@ -118,7 +118,7 @@ def test_initial_view_is_the_first_usable_frame_after_the_base_is_ready():
 
 
 def test_arming_timeout_is_a_fault_with_zero_sent():
-    from firmware_py.supervisor import SupervisorConfig
+    from firmware_py.runtime.supervisor import SupervisorConfig
     rig = Rig(ScriptedController(FULL), arm_polls=10**6,
               supervisor=SupervisorConfig(arm_timeout=1.0))
     res = rig.until(Phase.FAULT, max_cycles=30)

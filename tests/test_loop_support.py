@@ -7,13 +7,14 @@ import math
 
 import numpy as np
 
-from drivers.base import BearingFrame
 from drivers.fakes import FakeBase, QueueBearingSource
-from firmware_py.clock import SimClock
-from firmware_py.control import ControlOutput
-from firmware_py.loop import FirmwareLoop, LoopConfig
-from firmware_py.supervisor import RobotConfig, Supervisor, SupervisorConfig
-from firmware_py.tensor import TensorEstimate
+from firmware_py.core.clock import SimClock
+from firmware_py.core.control import ControlOutput
+from firmware_py.core.frames import BearingFrame
+from firmware_py.core.robot import RobotConfig
+from firmware_py.core.tensor import TensorEstimate
+from firmware_py.runtime.loop import FirmwareLoop, LoopConfig
+from firmware_py.runtime.supervisor import Supervisor, SupervisorConfig
 
 N_FEATURES = 20
 

@@ -24,7 +24,6 @@ from pathlib import Path
 import pytest
 
 from drivers.mavlink_rover import (
-    ROVER_MODES,
     TYPE_MASK_VELOCITY_YAW_RATE,
     MavlinkRoverDriver,
     MavlinkTransportConfig,

@@ -322,7 +322,7 @@ def test_signed_vehicle_drops_unsigned_and_wrongly_signed_commands():
 
 def test_endpoint_publishes_bearing_frames_of_the_true_pose():
     from drivers.bearing_udp import BearingUdpConfig, BearingUdpSender, BearingUdpSource
-    from firmware_py.tensor import bearings_of_points
+    from firmware_py.core.tensor import bearings_of_points
     from hil_sim.mavlink_vehicle import simulated_scene
 
     sensor, target = simulated_scene(seed=4)

@@ -17,8 +17,8 @@ from pydantic import ValidationError
 from drivers import cansimple as cs
 from drivers.base import DriverError
 from drivers.odrive_can import CanTransportConfig, OdriveCanDriver
-from firmware_py.kinematics import wheel_speeds
-from firmware_py.supervisor import RobotConfig
+from firmware_py.core.kinematics import wheel_speeds
+from firmware_py.core.robot import RobotConfig
 from hil_sim.can_node import BaseNode, CanNodeConfig
 from hil_sim.odrive_axis import AxisConfig
 

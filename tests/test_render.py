@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from drivers.camera import CapturedFrame
-from firmware_py.tensor import bearings_of_points
-from firmware_py.vision import CameraConfig, CameraModel, wrap_angle
-from hil_sim.render import (Post, RenderConfig, RenderedCamera, Renderer, SceneConfig,
-                            TexturedWorld, Wall)
+from firmware_py.core.tensor import bearings_of_points
+from firmware_py.vision.camera_model import CameraConfig, CameraModel, wrap_angle
+from hil_sim.render import Post, RenderedCamera, Renderer, TexturedWorld, Wall
+from hil_sim.render_config import RenderConfig, SceneConfig
 
 
 def one_post_world(x, z, radius=0.3):
@@ -23,7 +23,7 @@ def test_ground_truth_follows_the_bearing_convention():
     """Pixels on objects: the exact ray-cast world point has the pixel's bearing under
     NOTES §1 (theta = atan2(x_c, z_c)), from any pose."""
     cam = CameraModel(CameraConfig())
-    r = Renderer(SceneConfig(seed=3).build(), cam)
+    r = Renderer(TexturedWorld.from_scene(SceneConfig(seed=3)), cam)
     rng = np.random.default_rng(1)
     uv = np.column_stack([rng.uniform(0, 639, 4000), rng.uniform(0, 479, 4000)])
     for pose in [(0.0, 0.0, 0.0), (0.7, -1.2, 0.9), (-1.0, 1.5, -2.8)]:
@@ -74,7 +74,7 @@ def test_panorama_column_of_a_post():
 
 
 def test_rendering_is_seeded_and_sensor_effects_vary():
-    r = Renderer(SceneConfig(seed=2).build())
+    r = Renderer(TexturedWorld.from_scene(SceneConfig(seed=2)))
     a = r.render((0.2, -1.0, 0.3), np.random.default_rng(7))
     b = r.render((0.2, -1.0, 0.3), np.random.default_rng(7))
     c = r.render((0.2, -1.0, 0.3), np.random.default_rng(8))
@@ -88,10 +88,10 @@ def test_rendering_is_seeded_and_sensor_effects_vary():
 
 
 def test_worlds_are_seeded():
-    w1, w2 = SceneConfig(seed=5).build(), SceneConfig(seed=5).build()
+    w1, w2 = TexturedWorld.from_scene(SceneConfig(seed=5)), TexturedWorld.from_scene(SceneConfig(seed=5))
     assert w1.posts == w2.posts
     np.testing.assert_array_equal(w1.textures[0], w2.textures[0])
-    assert SceneConfig(seed=6).build().posts != w1.posts
+    assert TexturedWorld.from_scene(SceneConfig(seed=6)).posts != w1.posts
     assert all(math.hypot(p.x, p.z) >= 2.5 for p in w1.posts)
 
 

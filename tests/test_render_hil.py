@@ -11,11 +11,13 @@ import numpy as np
 import pytest
 
 from drivers.base import DriverError
-from drivers.camera import CameraCapture, CaptureConfig, CapturedFrame
-from firmware_py.clock import SimClock
-from firmware_py.config import load_config
-from firmware_py.loop import Phase
-from hil_sim.render import RenderedCamera, build_rendered_loop
+from drivers.camera import CameraCapture, CapturedFrame
+from drivers.camera_config import CaptureConfig
+from firmware_py.app.config import load_config
+from firmware_py.app.wiring import build_rendered_loop
+from firmware_py.core.clock import SimClock
+from firmware_py.runtime.loop import Phase
+from hil_sim.render import RenderedCamera
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +119,7 @@ def test_camera_failure_mid_run_holds_with_zero(cfg, mode, status, why, caplog):
     # reason is in the log
     holds = [t for t in res.transitions if t.target is Phase.HOLD]
     assert holds and holds[0].t >= grabber.bad_since and holds[0].cause
-    # the recorded hold cause carries the camera's own account (firmware_py.loop)
+    # the recorded hold cause carries the camera's own account (firmware_py.runtime.loop)
     assert f"(source {status}: " in holds[0].cause and why in holds[0].cause
     assert hil.loop.phases.phase is Phase.HOLD
     assert f"camera: {status}: {hil.source.reason}" in [
@@ -165,7 +167,8 @@ def test_unreadable_camera_file_through_the_loop(cfg, tmp_path, caplog):
 def test_rendered_source_for_the_hil_command(cfg, tmp_path):
     """`make_rendered_source`: what `tt1d hil --camera rendered` uses in the controller
     process: a pose callable in, a BearingSource out, framed on the loop's clock."""
-    from firmware_py.vision import CameraConfig, CameraModel, TargetView, TargetViewError
+    from firmware_py.vision.camera_model import CameraConfig, CameraModel
+    from firmware_py.vision.target_view import TargetView, TargetViewError
     from hil_sim.render import make_rendered_source
 
     clock = SimClock()

@@ -1,5 +1,5 @@
 """Resection of the current view against the fixed initial and target views
-(firmware_py.resection): triangulation, the linear solution, RANSAC, the fixed point at the
+(firmware_py.core.resection): triangulation, the linear solution, RANSAC, the fixed point at the
 target, bad input."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from firmware_py.angles import wrap, wrap_array
-from firmware_py.resection import camera_from_pose, resect, triangulate
-from firmware_py.tensor import TensorError, bearings_of_points, target_in_camera
+from firmware_py.core.angles import wrap, wrap_array
+from firmware_py.core.resection import camera_from_pose, resect, triangulate
+from firmware_py.core.tensor import TensorError, bearings_of_points, target_in_camera
 
 C1 = (-0.55, -1.35, math.radians(-35.0))
 D1 = math.hypot(C1[0], C1[1])

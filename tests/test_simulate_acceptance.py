@@ -14,7 +14,7 @@ import math
 
 import pytest
 
-from firmware_py.control import ControllerConfig
+from firmware_py.core.control import ControllerConfig
 from hil_sim.offline import PAPER_POSES, SimulationConfig, run, spread_poses
 
 

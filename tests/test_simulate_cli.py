@@ -1,4 +1,4 @@
-"""`tt1d simulate` and `tt1d paper-table` through their main path (firmware_py.cli.main),
+"""`tt1d simulate` and `tt1d paper-table` through their main path (firmware_py.app.cli.main),
 headless: JSON output, plots, configuration files, and bad input (exit code 2)."""
 
 import json
@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from firmware_py.cli import main
+from firmware_py.app.cli import main
 
 QUICK = ["--initial=0,-3,0", "--rate", "20"]
 

@@ -8,9 +8,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from hil_sim.offline import (SimulationConfig, parse_pose, run,
-                                    sign_changes_per_second, spread_poses)
-from firmware_py.tensor import metric_tensor, normalize
+from firmware_py.core.tensor import metric_tensor, normalize
+from hil_sim.offline import SimulationConfig, parse_pose, run, sign_changes_per_second, spread_poses
 from hil_sim.plant import arc_step
 
 
@@ -130,7 +129,7 @@ def test_spread_poses_cover_the_range():
     poses = spread_poses(20)
     d = [math.hypot(x, z) for x, z, _ in poses]
     assert min(d) == pytest.approx(3.0, abs=1e-3) and max(d) == pytest.approx(25.0, abs=1e-3)
-    from firmware_py.tensor import bearings_of_points
+    from firmware_py.core.tensor import bearings_of_points
     beta = [math.degrees(bearings_of_points((x, z, math.radians(p)), [(0.0, 0.0)])[0])
             for x, z, p in poses]
     assert min(beta) < -150 and max(beta) > 150
@@ -138,7 +137,7 @@ def test_spread_poses_cover_the_range():
 
 
 def test_plots_need_traces(tmp_path):
-    from firmware_py.plots import write_figures
+    from firmware_py.app.plots import write_figures
     r = run((0.0, -4.0, 0.0), controller=Scripted(t_end=0.5), record=False)
     with pytest.raises(ValueError):
         write_figures([r], tmp_path)

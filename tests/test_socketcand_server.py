@@ -238,11 +238,11 @@ def test_a_client_leaving_does_not_disturb_the_others(server, clients):
 
 
 def test_parse_and_format_helpers():
-    assert parse_send("send 02D 8 0 0 20 c0 0 0 80 3e".split()) == (
+    assert parse_send(["send", "02D", "8", "0", "0", "20", "c0", "0", "0", "80", "3e"]) == (
         0x2D, False, bytes.fromhex("000020c00000803e"))
-    assert parse_send("send 12345678 0".split()) == (0x12345678, True, b"")
+    assert parse_send(["send", "12345678", "0"]) == (0x12345678, True, b"")
     with pytest.raises(ValueError):
-        parse_send("send 02D 2 0".split())
+        parse_send(["send", "02D", "2", "0"])
     assert format_frame(0x2D, False, b"\x01\xab", 12.5) == b"< frame 02D 12.500000 01AB >"
     assert format_frame(0x1, True, b"", 1.0) == b"< frame 00000001 1.000000  >"
 

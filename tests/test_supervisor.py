@@ -9,14 +9,14 @@ import math
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_loop_support import Rig, ScriptedController, estimate
 
 from drivers.base import BaseFeedback, DriverError
-from firmware_py.control import ControlOutput
-from firmware_py.kinematics import wheel_speeds
-from firmware_py.phases import Phase
-from firmware_py.supervisor import (AngularLimits, AxisLimits, LinearLimits, RobotConfig,
-                                    Supervisor, SupervisorConfig)
-from test_loop_support import Rig, ScriptedController, estimate
+from firmware_py.core.control import ControlOutput
+from firmware_py.core.kinematics import wheel_speeds
+from firmware_py.core.robot import AngularLimits, AxisLimits, LinearLimits, RobotConfig
+from firmware_py.runtime.phases import Phase
+from firmware_py.runtime.supervisor import Supervisor, SupervisorConfig
 
 FULL = [(0.0, "bootstrap"), (1.0, "align"), (2.0, "position"), (3.0, "orientation")]
 
@@ -155,7 +155,7 @@ def test_software_estop_and_stop_request():
 def test_controller_exception_is_contained_zero_and_fault():
     rig = Rig(ScriptedController(FULL, raise_at=2.5))
     res = rig.until(Phase.FAULT)
-    assert "controller exception: RuntimeError: boom" == rig.supervisor.fault
+    assert rig.supervisor.fault == "controller exception: RuntimeError: boom"
     assert_zero_now(rig, res)
     assert rig.base.stops == 1
     result = rig.loop.finish()

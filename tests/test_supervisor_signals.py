@@ -14,10 +14,10 @@ from pathlib import Path
 
 import pytest
 
+from firmware_py.app.config import load_config
 from firmware_py.app.report import report_main
-from firmware_py.clock import SimClock
-from firmware_py.config import load_config
-from firmware_py.records import read_telemetry
+from firmware_py.core.clock import SimClock
+from firmware_py.runtime.records import read_telemetry
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -93,7 +93,7 @@ def test_signal_sends_zero_then_exits(tmp_path, proc, sig, code, result):
 
 
 def test_in_process_sim_runs_the_real_controller_and_estimator(tmp_path):
-    from firmware_py.app.run import build_loop
+    from firmware_py.app.wiring import build_loop
 
     cfg = load_config(write_config(tmp_path))
     clock = SimClock(0.0)

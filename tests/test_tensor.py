@@ -7,10 +7,20 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_py.tensor import (
-    CALIBRATED_CONSTRAINTS, IDX, EstimationConfig, TensorError, TensorEstimate,
-    bearing_vectors, bearings_of_points, estimate_tensor, metric_tensor, normalize,
-    tensor_rate, transfer_residuals, trilinear,
+from firmware_py.core.tensor import (
+    CALIBRATED_CONSTRAINTS,
+    IDX,
+    EstimationConfig,
+    TensorError,
+    TensorEstimate,
+    bearing_vectors,
+    bearings_of_points,
+    estimate_tensor,
+    metric_tensor,
+    normalize,
+    tensor_rate,
+    transfer_residuals,
+    trilinear,
 )
 
 ORIGIN = (0.0, 0.0, 0.0)

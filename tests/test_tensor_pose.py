@@ -7,9 +7,15 @@ import math
 import numpy as np
 import pytest
 
-from firmware_py import tensor_pose as tp
-from firmware_py.tensor import (TensorError, TensorEstimate, bearings_of_points, estimate_tensor,
-                                metric_tensor, target_in_camera)
+from firmware_py.core import tensor_pose as tp
+from firmware_py.core.tensor import (
+    TensorError,
+    TensorEstimate,
+    bearings_of_points,
+    estimate_tensor,
+    metric_tensor,
+    target_in_camera,
+)
 
 
 def wrap(a):

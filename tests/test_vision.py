@@ -11,14 +11,17 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from drivers.base import BearingFrame, DriverError
+from drivers.base import DriverError
 from drivers.camera import CapturedFrame
-from firmware_py.tensor import bearings_of_points
-from firmware_py.views import form_triplets
-from firmware_py.vision import (CameraConfig, CameraModel, Frontend, FrontendConfig,
-                                TargetView, TargetViewError, VisionBearingSource, VisionError,
-                                wrap_angle)
-from hil_sim.render import Renderer, SceneConfig
+from firmware_py.core.frames import BearingFrame
+from firmware_py.core.tensor import bearings_of_points
+from firmware_py.core.views import form_triplets
+from firmware_py.vision.camera_model import CameraConfig, CameraModel, wrap_angle
+from firmware_py.vision.frontend import Frontend, VisionBearingSource, VisionError
+from firmware_py.vision.frontend_config import FrontendConfig
+from firmware_py.vision.target_view import TargetView, TargetViewError
+from hil_sim.render import Renderer, TexturedWorld
+from hil_sim.render_config import SceneConfig
 
 # ----------------------------------------------------------------------------- camera model
 
@@ -90,7 +93,7 @@ def test_fingerprint_and_calibration_diff():
 @pytest.fixture(scope="module")
 def scene():
     cam = CameraModel(CameraConfig())
-    renderer = Renderer(SceneConfig(seed=1).build(), cam)
+    renderer = Renderer(TexturedWorld.from_scene(SceneConfig(seed=1)), cam)
     front = Frontend(cam, None, FrontendConfig())
     rng = np.random.default_rng(11)
     target = front.teach([renderer.render((0.0, 0.0, 0.0), rng).image for _ in range(3)])
@@ -325,7 +328,7 @@ def test_too_few_features_and_matches(scene):
     strict = _frontend(scene, min_matches=len(same.frame) + 1).process(good, 0.0)
     assert strict.status == "too_few_matches" and len(strict.frame) == 0
     assert strict.counts["accepted"] == len(same.frame)
-    other = Renderer(SceneConfig(seed=99).build(), scene["cam"])   # another world
+    other = Renderer(TexturedWorld.from_scene(SceneConfig(seed=99)), scene["cam"])   # another world
     res = _frontend(scene).process(other.render((0, 0, 0)).image, 0.0)
     # only chance matches against a world with other textures
     assert res.counts["accepted"] < len(same.frame) / 3

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from drivers.base import DriverError
-from drivers.camera import CameraCapture, CaptureConfig, to_grey
+from drivers.camera import CameraCapture, to_grey
+from drivers.camera_config import CaptureConfig
 
 
 def _images(n, h=48, w=64):

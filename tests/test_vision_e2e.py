@@ -7,13 +7,19 @@ import json
 import numpy as np
 import pytest
 
-from firmware_py.cli import main
-from firmware_py.tensor import (bearings_of_points, estimate_tensor, metric_tensor,
-                                transfer_residuals)
-from firmware_py.views import form_triplets
-from firmware_py.vision import (CameraConfig, CameraModel, Frontend, TargetView,
-                                TargetViewError, wrap_angle)
-from hil_sim.render import Renderer, SceneConfig
+from firmware_py.app.cli import main
+from firmware_py.core.tensor import (
+    bearings_of_points,
+    estimate_tensor,
+    metric_tensor,
+    transfer_residuals,
+)
+from firmware_py.core.views import form_triplets
+from firmware_py.vision.camera_model import CameraConfig, CameraModel, wrap_angle
+from firmware_py.vision.frontend import Frontend
+from firmware_py.vision.target_view import TargetView, TargetViewError
+from hil_sim.render import Renderer, TexturedWorld
+from hil_sim.render_config import SceneConfig
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +40,7 @@ def tensor_angle_deg(a, b) -> float:
 @pytest.mark.parametrize("c1", [(0.4, -1.45, 0.3), (1.0, 1.1, 2.4), (-1.2, -0.9, -0.5)])
 def test_images_to_tensor(taught, c1, capsys):
     _, cam, target = taught
-    renderer = Renderer(SceneConfig().build(), cam)
+    renderer = Renderer(TexturedWorld.from_scene(SceneConfig()), cam)
     rng = np.random.default_rng(8)
     c2 = tuple(0.5 * np.asarray(c1))
     front = Frontend(cam, target)
@@ -108,7 +114,7 @@ def test_teach_from_an_image_directory(tmp_path, capsys):
     """`tt1d teach --source DIR`: the capture path (drivers.camera) end to end."""
     import cv2
 
-    renderer = Renderer(SceneConfig().build(), CameraModel(CameraConfig()))
+    renderer = Renderer(TexturedWorld.from_scene(SceneConfig()), CameraModel(CameraConfig()))
     rng = np.random.default_rng(0)
     shots = tmp_path / "shots"
     shots.mkdir()

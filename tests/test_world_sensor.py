@@ -5,11 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from drivers.base import BearingFrame
-from firmware_py.tensor import bearings_of_points
+from firmware_py.core.frames import BearingFrame
+from firmware_py.core.tensor import bearings_of_points
 from hil_sim.sensor import BearingSensor, SensorConfig
-from hil_sim.world import (PAPER_SCENE, ROOM_SCENE, LandmarkWorld, WorldConfig,
-                           distance_to_polyline)
+from hil_sim.world import PAPER_SCENE, ROOM_SCENE, LandmarkWorld, WorldConfig, distance_to_polyline
 
 
 def test_random_world_is_seeded_and_in_annulus():

@@ -1,4 +1,5 @@
-"""`tt1d check-config FILE`: validate a configuration without moving anything.
+"""`tt1d check-config [FILE]`: validate a configuration without moving anything (no
+FILE: the embedded default that `tt1d run` loads without ``--config``).
 
 Prints ``FILE: OK`` (and with ``--print`` the resolved configuration, every default
 filled in, as YAML) and exits 0; otherwise one line per problem on stderr, each naming
@@ -11,10 +12,11 @@ import sys
 
 import yaml
 
+from firmware_py.app.config import DEFAULT_CONFIG, load_config, resolved
+from firmware_py.core.schema import ConfigError
+
 
 def check_main(args) -> int:
-    from firmware_py.config import ConfigError, load_config, resolved
-
     try:
         cfg = load_config(args.file)
     except ConfigError as exc:
@@ -25,14 +27,15 @@ def check_main(args) -> int:
     if args.print:
         yaml.safe_dump(resolved(cfg), sys.stdout, sort_keys=False)
     else:
-        print(f"{args.file}: OK")
+        print(f"{args.file or '<embedded ' + DEFAULT_CONFIG + '>'}: OK")
     return 0
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("check-config", help="validate a YAML configuration",
                               description=__doc__)
-    p.add_argument("file", metavar="FILE", help="YAML configuration file")
+    p.add_argument("file", metavar="FILE", nargs="?", default=None,
+                   help="YAML configuration file (default: the embedded default)")
     p.add_argument("--print", action="store_true",
                    help="print the resolved configuration (defaults filled in)")
     p.set_defaults(func=check_main)

@@ -11,7 +11,7 @@ Starts the simulator process (``python -m hil_sim.can_node``, serving socketcand
 127.0.0.1 or on kernel vcan0; or ``python -m hil_sim.mavlink_vehicle`` on loopback UDP)
 with the scenario (`hil_sim.scenario`; ``--scenario FILE`` and/or flags), takes the
 target view it measures at the origin (the teach step), then runs the real firmware loop
-(`firmware_py.app.run.build_loop`: the CAN or MAVLink driver and the UDP bearing source)
+(`firmware_py.app.wiring.build_loop`: the CAN or MAVLink driver and the UDP bearing source)
 in this process until it is done or faults. With ``--mavproxy`` (scenario ``mavproxy``)
 the MAVLink link goes through a headless MAVProxy process (vehicle -> ``--master``,
 ``--out`` -> controller); the run starts once a vehicle heartbeat came through it.
@@ -40,7 +40,6 @@ import json
 import logging
 import math
 import os
-import queue
 import shutil
 import signal
 import socket
@@ -242,7 +241,7 @@ def _transport_dict(data: dict) -> dict:
 def controller_config_data(sc, config_path: str | None) -> tuple[dict, str]:
     """(the controller's YAML as a mapping, its path): ``config_path``, the scenario's
     ``controller_config`` or the bundled config/hil-<transport>.yaml."""
-    from firmware_py.config import ConfigError, parse_yaml
+    from firmware_py.core.schema import ConfigError, parse_yaml
 
     path = Path(config_path or sc.controller_config or CONFIG_DIR / f"hil-{sc.transport}.yaml")
     try:
@@ -294,7 +293,8 @@ def patch_config(data: dict, sc, *, bearing_port: int, mavlink_port: int | None 
 
 
 def validate(data: dict, source: str):
-    from firmware_py.config import ConfigError, validate_config
+    from firmware_py.app.config import validate_config
+    from firmware_py.core.schema import ConfigError
 
     try:
         return validate_config(data, source)
@@ -588,8 +588,8 @@ def build_scenario(args):
 
 def run_hil(args, progress_stream=None) -> tuple[int, dict]:
     """One HIL run; returns (exit code, summary). Raises UsageError (exit 2)."""
-    from firmware_py.app.run import build_loop, make_clock
-    from firmware_py.records import write_json_atomic
+    from firmware_py.app.wiring import build_loop, make_clock
+    from firmware_py.runtime.records import write_json_atomic
     from hil_sim.scenario import pose_error
 
     sc = build_scenario(args)
@@ -827,7 +827,7 @@ def hil_main(args) -> int:
             print(json.dumps({"result": "usage_error", "success": False, "error": str(exc)}))
         return 2
     if args.json:
-        from firmware_py.records import _finite_json
+        from firmware_py.runtime.records import _finite_json
         print(json.dumps(_finite_json(summary)), flush=True)
     else:
         print(_fmt_error(summary), flush=True)

@@ -88,7 +88,7 @@ def main(args) -> int:
     if args.plot:
         from pathlib import Path
 
-        from firmware_py.plots import write_figures
+        from firmware_py.app.plots import write_figures
         write_figures(results[:4], Path(args.plot) / "phi1_known")
         write_figures(results[4:], Path(args.plot) / "phi1_zero")
     if args.json:

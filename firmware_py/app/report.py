@@ -55,7 +55,7 @@ def render(run_dir, out_dir=None) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from firmware_py.records import TENSOR_NAMES, read_telemetry
+    from firmware_py.runtime.records import TENSOR_NAMES, read_telemetry
 
     run_dir = Path(run_dir)
     cols = read_telemetry(run_dir)

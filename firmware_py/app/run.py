@@ -19,8 +19,11 @@ import logging
 import os
 import signal
 import sys
-from dataclasses import dataclass
 from pathlib import Path
+
+from firmware_py.app.config import load_config
+from firmware_py.app.wiring import build_loop
+from firmware_py.core.schema import ConfigError
 
 log = logging.getLogger("tt1d.run")
 
@@ -92,68 +95,6 @@ class InstanceLock:
         self.release()
 
 
-@dataclass
-class Built:
-    loop: object
-    transport: object
-    record: object | None
-
-
-def make_clock(cfg):
-    """The loop clock: real monotonic, or scaled (loop.time_scale != 1: the in-process
-    simulator, or a HIL simulator peer running at the same scale)."""
-    from firmware_py.clock import MonotonicClock, ScaledClock
-
-    if cfg.loop.time_scale != 1.0:
-        return ScaledClock(cfg.loop.time_scale, spin_s=cfg.loop.spin_s)
-    return MonotonicClock(cfg.loop.spin_s)
-
-
-def build_loop(cfg, *, clock=None, record: bool | None = None, config_dump: dict | None = None,
-               record_threaded: bool = True, record_name: str = "run", source=None,
-               target=None) -> Built:
-    """Everything of a run from a validated config: transport, controller, supervisor,
-    estimator, run record (``<root_dir>/<date-time>-<record_name>/``), e-stop file input,
-    and the `FirmwareLoop` tying them together. ``source`` / ``target`` replace the
-    transport's bearing source (closed) and target view: the rendered camera and the
-    view taught from it (`tt1d hil --camera rendered`)."""
-    from drivers.factory import build_transport
-    from firmware_py.config import resolved
-    from firmware_py.control import HomingController
-    from firmware_py.loop import FirmwareLoop, make_estimator
-    from firmware_py.records import RunRecord
-    from firmware_py.supervisor import Supervisor
-
-    clock = clock or make_clock(cfg)
-    transport = build_transport(cfg, clock)
-    if source is not None:
-        try:
-            transport.source.close()
-        except Exception:  # noqa: BLE001 - the replaced source is not used
-            pass
-        transport.source = source
-    if target is not None:
-        transport.target = target
-    phi1 = transport.phi1 if cfg.controller.phi1_mode == "known" else None
-    controller = HomingController(cfg.controller, phi1=phi1)
-    supervisor = Supervisor(cfg.robot, cfg.supervisor, max_frame_age=cfg.loop.max_frame_age)
-    estimator = transport.estimator or make_estimator(cfg.estimation, transport.rng)
-    rec = None
-    if cfg.logging.record if record is None else record:
-        rec = RunRecord.create(cfg.logging.root_dir, config_dump or resolved(cfg),
-                               name=record_name, flush_interval=cfg.logging.flush_interval,
-                               threaded=record_threaded)
-    estops = []
-    if cfg.supervisor.estop_file:
-        path = Path(cfg.supervisor.estop_file)
-        estops.append(lambda: f"e-stop file {path} exists" if path.exists() else None)
-    loop = FirmwareLoop(config=cfg.loop, supervisor=supervisor, controller=controller,
-                        driver=transport.driver, source=transport.source,
-                        target=transport.target, clock=clock, estimator=estimator,
-                        record=rec, estops=estops)
-    return Built(loop=loop, transport=transport, record=rec)
-
-
 def _set_realtime(priority: int | None) -> None:
     if priority is None:
         return
@@ -166,8 +107,6 @@ def _set_realtime(priority: int | None) -> None:
 
 
 def run_main(args) -> int:
-    from firmware_py.config import ConfigError, load_config
-
     try:
         cfg = load_config(args.config)
     except ConfigError as exc:
@@ -187,11 +126,10 @@ def run_main(args) -> int:
     try:
         try:
             built = build_loop(cfg)
+        except ConfigError as exc:
+            print(str(exc), file=sys.stderr)
+            return 2
         except Exception as exc:  # noqa: BLE001 - config files that point at broken things
-            from firmware_py.config import ConfigError as _CE
-            if isinstance(exc, _CE):
-                print(str(exc), file=sys.stderr)
-                return 2
             log.error("cannot start: %s: %s", type(exc).__name__, exc)
             return 1
         loop = built.loop

@@ -20,8 +20,8 @@ import sys
 
 from pydantic import BaseModel, ValidationError
 
+from firmware_py.core.tensor import EstimationConfig
 from hil_sim.offline import SimulationConfig, SimulationResult, parse_pose, run
-from firmware_py.tensor import EstimationConfig
 from hil_sim.plant import PlantConfig
 
 
@@ -89,25 +89,25 @@ def seed_arg(text: str) -> int:
 
 # ------------------------------------------------------------------ configuration
 def _controller_config_cls():
-    from firmware_py.control import ControllerConfig
+    from firmware_py.core.control import ControllerConfig
     return ControllerConfig
 
 
 def load_sections(path: str | None) -> dict[str, BaseModel]:
     """The controller, estimation, simulation and plant settings for a run.
 
-    The file is the application configuration (`firmware_py.config`, validated by its
+    The file is the application configuration (`firmware_py.app.config`, validated by its
     `validate_config`: controller, estimation, and transport.plant when the transport is the
     simulator), plus an optional top-level `simulation` section (`SimulationConfig`) that
     only this command reads; it is taken out before the application config is validated
-    unless `Tt1dConfig` has a `simulation` field itself. Without `firmware_py.config` the
+    unless `Tt1dConfig` has a `simulation` field itself. Without `firmware_py.app.config` the
     sections controller, estimation, simulation and plant are read directly. Missing
     sections take their defaults. Raises UsageError listing the problems."""
     if path is None:
         return {"controller": _controller_config_cls()(), "estimation": EstimationConfig(),
                 "simulation": SimulationConfig(), "plant": PlantConfig()}
     try:
-        from firmware_py import config as app_config
+        from firmware_py.app import config as app_config
     except ImportError:
         app_config = None
     data = _read_yaml(path, app_config)
@@ -252,7 +252,7 @@ def main(args) -> int:
     r = run(args.initial, s["controller"], s["simulation"], estimation=s["estimation"],
             plant=s["plant"], seed=args.seed, record=args.plot is not None)
     if args.plot:
-        from firmware_py.plots import write_figures
+        from firmware_py.app.plots import write_figures
         write_figures([r], args.plot)
     if args.json:
         print(json.dumps(r.to_dict()))

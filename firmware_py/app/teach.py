@@ -7,7 +7,7 @@ Grabs `--frames` frames (from the ``capture`` section's source, or the rendered 
 of `hil_sim.render` at the origin), keeps the features that are stable across them
 (`Frontend.teach`) and writes the target view file (`firmware_py.vision.target_view`).
 
-The YAML file is validated whole by `firmware_py.config.load_config`; teaching uses
+The YAML file is validated whole by `firmware_py.app.config.load_config`; teaching uses
 its sections ``camera`` (`CameraConfig`), ``vision`` (`FrontendConfig`), ``capture``
 (`CaptureConfig`), ``render`` (`RenderConfig`) and ``scene`` (`SceneConfig`) for
 ``--camera rendered``.
@@ -32,14 +32,16 @@ from drivers.camera import CameraCapture
 from firmware_py.vision.camera_model import CameraModel
 from firmware_py.vision.frontend import BadImageError, Frontend, VisionError
 
+
 class TeachConfigError(ValueError):
     """The vision sections of the configuration are unusable (exit code 2)."""
 
 
 def read_sections(path: str | Path | None) -> dict[str, BaseModel]:
-    """The vision sections of a validated configuration (`firmware_py.config.load_config`;
+    """The vision sections of a validated configuration (`firmware_py.app.config.load_config`;
     without a path, the embedded default configuration)."""
-    from firmware_py.config import ConfigError, load_config
+    from firmware_py.app.config import load_config
+    from firmware_py.core.schema import ConfigError
 
     try:
         cfg = load_config(path)
@@ -70,9 +72,10 @@ def teach(sections: dict, *, frames: int = 8, rendered: bool = False,
     camera = CameraModel(sections["camera"])
     front = Frontend(camera, None, sections["vision"])
     if rendered:
-        from hil_sim.render import Renderer
+        from hil_sim.render import Renderer, TexturedWorld
 
-        renderer = Renderer(sections["scene"].build(sections["render"].texture_resolution),
+        renderer = Renderer(TexturedWorld.from_scene(sections["scene"],
+                                                    sections["render"].texture_resolution),
                             camera, sections["render"])
         rng = np.random.default_rng(seed)
         images = [renderer.render((0.0, 0.0, 0.0), rng).image for _ in range(frames)]

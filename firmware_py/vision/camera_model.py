@@ -30,10 +30,9 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from firmware_py.angles import wrap_array
+from firmware_py.core.angles import wrap_array
 
-
-wrap_angle = wrap_array   # re-exported: the one home is firmware_py.angles
+wrap_angle = wrap_array   # re-exported: the one home is firmware_py.core.angles
 
 
 class CameraConfig(BaseModel):

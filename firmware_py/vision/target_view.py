@@ -24,7 +24,7 @@ used at teaching), ``created`` (ISO time, informative) and ``stability`` (teachi
 statistics, informative).
 
 The feature id of keypoint i is i: the bearing frames of the front end use these ids,
-so `firmware_py.views.form_triplets` joins views on them.
+so `firmware_py.core.views.form_triplets` joins views on them.
 
 Loading checks everything: a wrong format, a newer version, missing members,
 inconsistent shapes, non-finite values, bearings that do not follow from the stored
@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.base import BearingFrame
+from firmware_py.core.frames import BadFrameError, BearingFrame
 from firmware_py.vision.camera_model import CameraConfig, CameraModel, wrap_angle
 
 FORMAT_NAME = "tt1d-target-view"
@@ -219,3 +219,30 @@ def _validate(v: TargetView) -> None:
     if np.any(err > 1e-6):
         raise TargetViewError("stored bearings do not follow from the stored keypoints and "
                               "calibration (file altered or corrupt)")
+
+
+def load_target_view(path) -> BearingFrame:
+    """A target view file -> BearingFrame: a `TargetView` archive (``.npz``) or a JSON
+    file ``{"ids": [int...], "bearings_rad": [float...]}`` (bearings only, as the
+    simulators measure it). Raises TargetViewError saying what is wrong."""
+    p = Path(path)
+    if p.suffix.lower() == ".npz":
+        return TargetView.load(p).frame()
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise TargetViewError(f"{p}: target view: cannot read: {exc}") from None
+    if not isinstance(data, dict) or "ids" not in data or "bearings_rad" not in data:
+        raise TargetViewError(f"{p}: target view: expected an object with 'ids' and "
+                              "'bearings_rad'")
+    try:
+        return BearingFrame.create(data["ids"], data["bearings_rad"], stamp=0.0)
+    except BadFrameError as exc:
+        raise TargetViewError(f"{p}: target view: {exc}") from None
+
+
+def save_target_view(path, frame: BearingFrame) -> None:
+    """Write a BearingFrame as a JSON target view file (bearings only)."""
+    Path(path).write_text(json.dumps({"ids": np.asarray(frame.ids).tolist(),
+                                      "bearings_rad": np.asarray(frame.bearings).tolist()}),
+                          encoding="utf-8")

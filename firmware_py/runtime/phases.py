@@ -5,7 +5,7 @@
     any phase -> fault (zero command, latched until `reset`, which returns to idle)
 
 The active phases (bootstrap, align, position, orientation) mirror the controller's own
-phase (`firmware_py.control.ControlOutput.phase`); they only move forward. `hold` goes
+phase (`firmware_py.core.control.ControlOutput.phase`); they only move forward. `hold` goes
 back to the active phase it interrupted. `done` is terminal.
 """
 

@@ -19,7 +19,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from firmware_py.angles import wrap_array as _wrap
+from firmware_py.core.angles import wrap_array as _wrap
 
 #: Flattened index of each named element, e.g. IDX["121"] == 2.
 IDX = {f"{i}{j}{k}": 4 * (i - 1) + 2 * (j - 1) + (k - 1)
@@ -97,7 +97,7 @@ class TensorEstimate:
     """Result of `estimate_tensor` (or of `TensorEstimate.from_metric`).
 
     tensor:        (2, 2, 2), unit Frobenius norm; its sign is NOT fixed here (see
-                   `firmware_py.tensor_pose.orient` and `normalize`).
+                   `firmware_py.core.tensor_pose.orient` and `normalize`).
     inliers:       bool mask over the input triplets.
     residuals_rad: angular transfer residual of every triplet in view 1, rad, in (-pi/2, pi/2].
     trustworthy:   False when the bearings do not determine the tensor (start degeneracy,
@@ -112,7 +112,7 @@ class TensorEstimate:
     theta1..3:     the input bearings (rad, wrapped), kept for the sign (cheirality) test.
     sign_known:    True when the sign of `tensor` is physically right (metric tensors).
     phi1, t1:      the initial view's heading (rad) and the target's unit direction in it
-                   (tx1, tz1), when the estimator knows them (`firmware_py.estimator`
+                   (tx1, tz1), when the estimator knows them (`firmware_py.core.estimator`
                    resection estimates); None otherwise.
     """
 
@@ -184,7 +184,7 @@ class EstimationConfig(BaseModel):
     max_degeneracy: float = Field(0.3, gt=0.0, le=1.0)
     """An estimate whose `degeneracy` exceeds this is not trustworthy (no baseline yet)."""
     resection: bool = True
-    """Online estimation (`firmware_py.estimator`): once the baseline suffices, resect the
+    """Online estimation (`firmware_py.core.estimator`): once the baseline suffices, resect the
     current view against the fixed initial and target views instead of estimating a new
     tensor every frame (well posed at the target). False: the raw per-frame estimate."""
     baseline_parallax_ratio: float = Field(0.1, gt=0.0, le=1.0)

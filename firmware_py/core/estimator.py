@@ -2,7 +2,7 @@
 then resection of the current view against the fixed initial and target views.
 
 `OnlineEstimator` is what the loop calls for every new frame ((theta1, theta2, theta3) in,
-`TensorEstimate` out; the tensor's single home stays `firmware_py.tensor`):
+`TensorEstimate` out; the tensor's single home stays `firmware_py.core.tensor`):
 
 1. **baseline**: `tensor.estimate_tensor` on the triplets. The estimate is passed on as
    untrustworthy (the controller keeps its bootstrap motion) until the start parallax of
@@ -32,11 +32,18 @@ from dataclasses import replace
 
 import numpy as np
 
-from firmware_py import tensor_pose
-from firmware_py.angles import wrap, wrap_array
-from firmware_py.resection import Keyframe, refine_initial_view, resect, triangulate
-from firmware_py.tensor import (EstimationConfig, TensorError, TensorEstimate, estimate_tensor,
-                                metric_tensor, target_in_camera, validate_bearings)
+from firmware_py.core import tensor_pose
+from firmware_py.core.angles import wrap, wrap_array
+from firmware_py.core.resection import Keyframe, refine_initial_view, resect, triangulate
+from firmware_py.core.tensor import (
+    EstimationConfig,
+    TensorError,
+    TensorEstimate,
+    estimate_tensor,
+    metric_tensor,
+    target_in_camera,
+    validate_bearings,
+)
 
 __all__ = ["OnlineEstimator", "start_parallax"]
 

@@ -30,9 +30,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from firmware_py import tensor_pose
-from firmware_py.angles import wrap as _wrap
-from firmware_py.tensor import TensorError, TensorEstimate, normalize, tensor_rate
+from firmware_py.core import tensor_pose
+from firmware_py.core.tensor import TensorError, TensorEstimate, normalize, tensor_rate
 
 __all__ = ["ControllerConfig", "ControlOutput", "HomingController", "LAW_CODES",
            "decoupling_matrix"]
@@ -262,7 +261,7 @@ class HomingController:
 
     def _from_estimator(self, estimate: TensorEstimate | None) -> bool:
         """Take phi1 and t1 from an estimate that carries them (resection estimates:
-        `firmware_py.estimator`), unless phi1 is given or fixed. True when taken."""
+        `firmware_py.core.estimator`), unless phi1 is given or fixed. True when taken."""
         if (estimate is None or estimate.phi1 is None or estimate.t1 is None
                 or self._phi1_given is not None or self.config.phi1_mode == "zero"):
             return False

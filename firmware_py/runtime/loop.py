@@ -2,7 +2,7 @@
 base driver, one cycle per period, each cycle recorded.
 
 Timing: cycles are due on absolute deadlines ``t0 + k / rate_hz`` of the injected clock
-(`firmware_py.clock`), so the schedule never drifts. Per cycle the loop measures the
+(`firmware_py.core.clock`), so the schedule never drifts. Per cycle the loop measures the
 wake-up jitter (wake time - deadline), the compute time (end - wake) and whether the
 cycle overran (it ended after the next deadline). After an overrun the loop skips to
 the next deadline still in the future: the grid does not slip; the skipped deadlines
@@ -19,12 +19,12 @@ Per cycle (see docs/runtime.md):
    least ``min_triplets`` features shared with the target view becomes the initial
    view (view 1) and the run enters bootstrap;
 3. on every new frame: triplets (initial, current, target) -> the estimator
-   (`firmware_py.estimator.OnlineEstimator`: tensor, then resection);
+   (`firmware_py.core.estimator.OnlineEstimator`: tensor, then resection);
 4. `Supervisor.assess` -> run / hold / fault; when running, the controller steps
    (through `Supervisor.step_controller`) and its phase drives the phase machine;
 5. `Supervisor.filter` limits the command; it goes to ``driver.send_velocity`` every
    cycle after arming (zeros included: they feed the base's command watchdog);
-6. the cycle is recorded (`firmware_py.records`).
+6. the cycle is recorded (`firmware_py.runtime.records`).
 Every phase change is also sent to ``driver.notify(text)`` when the driver has it (MAVLink:
 STATUSTEXT for the ground station; a fault with ``severity=3``, MAV_SEVERITY_ERROR).
 The controller's time ``t`` (s) starts at 0 when bootstrap begins and does not advance
@@ -43,13 +43,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from drivers.base import BadFrameError, BaseDriver, BaseFeedback, BearingFrame, BearingSource
-from firmware_py.clock import Clock
-from firmware_py.phases import Phase, PhaseError, PhaseMachine, Transition, controller_phase
-from firmware_py.records import TENSOR_NAMES, RunRecord
-from firmware_py.supervisor import Command, Supervisor
-from firmware_py.tensor import TensorError, normalize
-from firmware_py.views import form_triplets
+from drivers.base import BaseDriver, BaseFeedback, BearingSource
+from firmware_py.core.clock import Clock
+from firmware_py.core.frames import BadFrameError, BearingFrame
+from firmware_py.core.tensor import TensorError, normalize
+from firmware_py.core.views import form_triplets
+from firmware_py.runtime.phases import Phase, PhaseError, PhaseMachine, Transition, controller_phase
+from firmware_py.runtime.records import TENSOR_NAMES, RunRecord
+from firmware_py.runtime.supervisor import Command, Supervisor
 
 log = logging.getLogger("tt1d.loop")
 
@@ -162,15 +163,6 @@ class LoopResult:
         return 0 if self.result in ("done", "stopped") else 1
 
 
-def make_estimator(config=None, rng: np.random.Generator | None = None):
-    """The run's estimator: a callable (theta1, theta2, theta3) -> TensorEstimate
-    (`firmware_py.estimator.OnlineEstimator`: tensor estimates, then resection once the
-    baseline suffices) with the estimation config and a seeded rng."""
-    from firmware_py.estimator import OnlineEstimator
-
-    return OnlineEstimator(config, rng if rng is not None else np.random.default_rng(0))
-
-
 def _finite_or_nan(x) -> float:
     try:
         f = float(x)
@@ -191,7 +183,7 @@ class FirmwareLoop:
                  estimator: Callable, record: RunRecord | None = None,
                  estops: Sequence[Callable[[], str | None]] = ()):
         if not isinstance(target, BearingFrame):
-            raise TypeError("target must be a drivers.base.BearingFrame")
+            raise TypeError("target must be a firmware_py.core.frames.BearingFrame")
         if len(target) < config.min_triplets:
             raise ValueError(f"target view has {len(target)} features, fewer than "
                              f"min_triplets={config.min_triplets}")

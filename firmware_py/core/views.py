@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.base import BearingFrame
+from firmware_py.core.frames import BearingFrame
 
 
 @dataclass(frozen=True)

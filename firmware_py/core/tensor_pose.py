@@ -32,8 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_py.angles import wrap as _wrap
-from firmware_py.tensor import TensorError, TensorEstimate
+from firmware_py.core.angles import wrap as _wrap
+from firmware_py.core.tensor import TensorError, TensorEstimate
 
 __all__ = ["Candidate", "Geometry", "complex_parts", "decompose", "cheirality_score",
            "recover_geometry", "orient", "pose_from_target", "target_bearing"]

@@ -35,9 +35,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_py.angles import wrap_array
-from firmware_py.tensor import TensorError, target_in_camera
-from firmware_py.tensor_pose import pose_from_target
+from firmware_py.core.angles import wrap_array
+from firmware_py.core.tensor import TensorError, target_in_camera
+from firmware_py.core.tensor_pose import pose_from_target
 
 __all__ = ["ResectionResult", "triangulate", "resect", "camera_from_pose", "refine_initial_view",
            "Keyframe"]

@@ -1,0 +1,240 @@
+"""The tt1d configuration: one YAML file, validated (pydantic v2) before anything moves.
+
+Sections (each model lives with the code it configures; this module composes them):
+
+=============  =================================================================
+robot          `firmware_py.core.robot.RobotConfig` (geometry, limits)
+controller     `firmware_py.core.control.ControllerConfig`
+estimation     `firmware_py.core.tensor.EstimationConfig`
+loop           `firmware_py.runtime.loop.LoopConfig` (rate, staleness)
+supervisor     `firmware_py.runtime.supervisor.SupervisorConfig`
+transport      one of `SimTransport` (kind: sim), `CanTransport` (kind: can),
+               `MavlinkTransport` (kind: mavlink), chosen by ``kind``
+target         `TargetConfig` (the taught target view)
+logging        `LoggingConfig` (run records, log level, lock file)
+camera, vision, capture, render, scene
+               the vision engineer's sections (`tt1d teach`, rendered camera)
+=============  =================================================================
+
+`load_config(path)` returns a `Tt1dConfig` or raises `ConfigError`, whose ``problems``
+are one readable line per problem, each naming the key path (``robot.wheel_radius:
+must be > 0 (got -0.1)``): unknown keys (with the closest known key), wrong types,
+out-of-range values, duplicate keys, YAML syntax errors with line and column, and
+cross-section inconsistencies. ``tt1d`` exits with code 2 on any of them.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from drivers.bearing_udp import BearingUdpConfig
+from drivers.camera_config import CaptureConfig
+from drivers.mavlink_rover import MavlinkTransportConfig
+from drivers.odrive_can import CanTransportConfig
+from firmware_py.core.control import ControllerConfig
+from firmware_py.core.robot import RobotConfig
+from firmware_py.core.schema import ConfigError, parse_yaml, read_yaml, validate
+from firmware_py.core.tensor import EstimationConfig
+from firmware_py.data import data_file
+from firmware_py.runtime.loop import LoopConfig
+from firmware_py.runtime.supervisor import SupervisorConfig
+from firmware_py.vision.camera_model import CameraConfig
+from firmware_py.vision.frontend_config import FrontendConfig
+from hil_sim.plant import PlantConfig
+from hil_sim.render_config import RenderConfig, SceneConfig
+from hil_sim.sensor import SensorConfig
+from hil_sim.world import ROOM_SCENE, WorldConfig
+
+#: The embedded default configuration (the in-process simulator), package data.
+DEFAULT_CONFIG = "default.yaml"
+
+
+# ----------------------------------------------------------------------------- sections
+class SimTransport(BaseModel):
+    """In-process simulator (`kind: sim`): a `drivers.fakes.FakeBase` moving a
+    `hil_sim.plant.Unicycle`, seen by a `hil_sim.sensor.BearingSensor` in a seeded
+    `hil_sim.world.LandmarkWorld`.
+
+    initial_pose:   start pose (x m, z m, phi deg); the target is the origin, heading 0.
+    seed:           seeds the world, the sensor and the estimator.
+    world, sensor, plant: the simulation engineer's sections.
+    frame_rate_hz:  bearing frames per (simulated) second.
+    frame_latency:  capture-to-delivery delay of a frame, s.
+    tensor:         "bearings" (estimated from the sensor) or "metric" (ground truth, eq. 3).
+    arm_polls:      polls the simulated base takes to become ready.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["sim"] = "sim"
+    initial_pose: tuple[float, float, float] = (-0.55, -1.35, -35.0)
+    seed: int = Field(default=0, ge=0)
+    world: WorldConfig = ROOM_SCENE
+    sensor: SensorConfig = SensorConfig(noise_deg=0.1, outlier_ratio=0.1)
+    plant: PlantConfig = PlantConfig()
+    frame_rate_hz: float = Field(default=30.0, gt=0.0, le=1000.0)
+    frame_latency: float = Field(default=0.0, ge=0.0, le=1.0)
+    tensor: Literal["bearings", "metric"] = "bearings"
+    arm_polls: int = Field(default=3, ge=1, le=10_000)
+
+    @field_validator("initial_pose")
+    @classmethod
+    def _finite_pose(cls, v):
+        if not all(math.isfinite(p) for p in v):
+            raise ValueError("initial_pose must be finite (x m, z m, phi deg)")
+        if math.hypot(v[0], v[1]) < 1e-6:
+            raise ValueError("initial_pose coincides with the target (the origin)")
+        return v
+
+
+class CanTransport(BaseModel):
+    """ODrive CANSimple base over CAN (`kind: can`): ``can`` is the driver's section
+    (`drivers.odrive_can.CanTransportConfig`); bearing frames arrive over UDP
+    (``bearing_udp``: `drivers.bearing_udp.BearingUdpConfig`).
+
+    hil:  the peer is the HIL simulator (`tt1d hil`): allows ``loop.time_scale`` (the
+          simulator runs its plant at the same scale) and a target view taken from the
+          simulator at start-up. Never set it on a real robot.
+    seed: seeds the estimator's RANSAC (None: from the OS, the field default).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["can"]
+    can: CanTransportConfig = CanTransportConfig()
+    bearing_udp: BearingUdpConfig = BearingUdpConfig()
+    hil: bool = False
+    seed: int | None = Field(default=None, ge=0)
+
+
+class MavlinkTransport(BaseModel):
+    """ArduPilot Rover over MAVLink (`kind: mavlink`): ``mavlink`` is the driver's section
+    (`drivers.mavlink_rover.MavlinkTransportConfig`); bearing frames arrive over UDP
+    (``bearing_udp``); ``hil`` and ``seed`` as in `CanTransport`."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["mavlink"]
+    mavlink: MavlinkTransportConfig = MavlinkTransportConfig()
+    bearing_udp: BearingUdpConfig = BearingUdpConfig()
+    hil: bool = False
+    seed: int | None = Field(default=None, ge=0)
+
+
+TransportConfig = Annotated[Union[SimTransport, CanTransport, MavlinkTransport],
+                            Field(discriminator="kind")]
+TRANSPORT_KINDS = ("sim", "can", "mavlink")
+
+
+class TargetConfig(BaseModel):
+    """The taught target view (view 3).
+
+    view_file: a target view taught by `tt1d teach` (``.npz``,
+               `firmware_py.vision.target_view`) or a JSON file ``{"ids": [int...],
+               "bearings_rad": [float...]}``; relative paths are relative to the config
+               file. None: the simulator measures it at the origin (sim only).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    view_file: str | None = None
+
+
+class LoggingConfig(BaseModel):
+    """Logs and run records.
+
+    root_dir:       run records go to <root_dir>/<date-time>-run/ (relative: to the cwd).
+    record:         write run records at all.
+    level:          log level on stderr.
+    flush_interval: telemetry flushed (and fsynced) at least this often, s (<= 1).
+    lock_file:      one `tt1d run` at a time holds an exclusive lock on this file.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    root_dir: str = "runs"
+    record: bool = True
+    level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    flush_interval: float = Field(default=1.0, gt=0.0, le=1.0)
+    lock_file: str = "/tmp/tt1d.lock"
+
+
+class Tt1dConfig(BaseModel):
+    """The whole configuration file (see the module docstring)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    robot: RobotConfig = RobotConfig()
+    controller: ControllerConfig = ControllerConfig()
+    estimation: EstimationConfig = EstimationConfig()
+    loop: LoopConfig = LoopConfig()
+    supervisor: SupervisorConfig = SupervisorConfig()
+    transport: TransportConfig = SimTransport()
+    target: TargetConfig = TargetConfig()
+    logging: LoggingConfig = LoggingConfig()
+    # vision sections (read by `tt1d teach` and the camera path; see docs/vision.md)
+    camera: CameraConfig = CameraConfig()
+    vision: FrontendConfig = FrontendConfig()
+    capture: CaptureConfig = CaptureConfig()
+    render: RenderConfig = RenderConfig()
+    scene: SceneConfig = SceneConfig()
+
+
+def cross_check(cfg: Tt1dConfig) -> list[str]:
+    """Consistency between sections (each problem names the keys involved)."""
+    problems = []
+    sim = cfg.transport.kind == "sim"
+    hil = bool(getattr(cfg.transport, "hil", False))
+    if cfg.loop.time_scale != 1.0 and not (sim or hil):
+        problems.append(f"loop.time_scale: only the sim transport can run faster or slower "
+                        f"than real time (got {cfg.loop.time_scale:g} with transport.kind "
+                        f"{cfg.transport.kind!r}; a HIL simulator peer: transport.hil: true)")
+    if cfg.controller.phi1_mode == "known" and not sim:
+        problems.append("controller.phi1_mode: 'known' needs the true initial heading, which "
+                        "only the sim transport has")
+    if cfg.target.view_file is None and not (sim or hil):
+        problems.append(f"target.view_file: required with transport.kind "
+                        f"{cfg.transport.kind!r} (only the simulator can measure the target)")
+    if cfg.loop.min_triplets < cfg.estimation.min_inliers:
+        problems.append(f"loop.min_triplets: must be >= estimation.min_inliers "
+                        f"({cfg.loop.min_triplets} < {cfg.estimation.min_inliers})")
+    if cfg.supervisor.min_inliers < cfg.estimation.min_inliers:
+        problems.append(f"supervisor.min_inliers: must be >= estimation.min_inliers "
+                        f"({cfg.supervisor.min_inliers} < {cfg.estimation.min_inliers})")
+    if cfg.loop.max_frame_age < 1.0 / cfg.loop.rate_hz:
+        problems.append(f"loop.max_frame_age: shorter than one cycle "
+                        f"({cfg.loop.max_frame_age:g} s < {1.0 / cfg.loop.rate_hz:g} s)")
+    return problems
+
+
+def validate_config(data: dict, source: str = "<config>") -> Tt1dConfig:
+    """Mapping -> Tt1dConfig, or ConfigError listing every problem."""
+    cfg = validate(Tt1dConfig, data, source)
+    problems = cross_check(cfg)
+    if problems:
+        raise ConfigError(source, problems)
+    return cfg
+
+
+def load_config(path=None) -> Tt1dConfig:
+    """Load and validate a YAML file (None: the embedded default, ``default.yaml`` of the
+    package data). Relative paths inside (target.view_file) are resolved against the
+    file's directory."""
+    if path is None:
+        text = data_file(DEFAULT_CONFIG).read_text(encoding="utf-8")
+        return validate_config(parse_yaml(text, f"<embedded {DEFAULT_CONFIG}>"),
+                               f"<embedded {DEFAULT_CONFIG}>")
+    p = Path(path)
+    cfg = validate_config(read_yaml(p), str(p))
+    if cfg.target.view_file is not None and not Path(cfg.target.view_file).is_absolute():
+        cfg.target.view_file = str((p.parent / cfg.target.view_file).resolve())
+    return cfg
+
+
+def resolved(cfg: Tt1dConfig) -> dict:
+    """The configuration with every default filled in (JSON/YAML-friendly)."""
+    return cfg.model_dump(mode="json")

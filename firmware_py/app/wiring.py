@@ -1,0 +1,245 @@
+"""The composition root: the one place that builds a transport, a clock, a loop and a
+rendered-camera loop from a validated configuration (`firmware_py.app.config.Tt1dConfig`).
+
+`build_loop` is used by ``tt1d run``, ``tt1d hil``, the rendered loop, the benches and
+the tests; nothing else assembles estimator + controller + supervisor + driver + source
++ record.
+
+Transports (`build_transport`):
+
+* ``sim``: the in-process simulator: a `drivers.fakes.FakeBase` integrating a
+  `hil_sim.plant.Unicycle`, a `drivers.fakes.SensorBearingSource` over a
+  `hil_sim.sensor.BearingSensor` in a seeded `hil_sim.world.LandmarkWorld`; the target
+  view is measured at the origin (heading 0) unless ``target.view_file`` is given.
+  ``tensor: metric`` replaces the estimator by the ground-truth tensor (eq. 3).
+* ``can``: `drivers.odrive_can.OdriveCanDriver` (geometry from the robot section);
+  ``mavlink``: `drivers.mavlink_rover.MavlinkRoverDriver`; both receive bearing frames
+  with `drivers.bearing_udp.BearingUdpSource` (from the HIL simulator or a vision
+  process) and need the taught ``target.view_file``.
+
+In simulation all randomness comes from ``transport.seed`` (numpy SeedSequence spawned
+per stream); field runs seed the estimator from the OS unless ``transport.seed`` is set
+(HIL runs set it, `tt1d hil`). ``transport.hil`` marks the HIL simulator as the peer;
+the same driver is built either way and never gets the simulator's ground truth
+(``Transport.truth`` stays None).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from drivers.base import BaseDriver, BearingSource, DriverError
+from drivers.bearing_udp import BearingUdpSource
+from drivers.fakes import FakeBase, SensorBearingSource
+from firmware_py.app.config import Tt1dConfig, resolved
+from firmware_py.core.clock import Clock, MonotonicClock, ScaledClock
+from firmware_py.core.control import HomingController
+from firmware_py.core.estimator import OnlineEstimator
+from firmware_py.core.frames import BearingFrame
+from firmware_py.core.schema import ConfigError
+from firmware_py.core.tensor import TensorEstimate, metric_tensor
+from firmware_py.runtime.loop import FirmwareLoop
+from firmware_py.runtime.records import RunRecord
+from firmware_py.runtime.supervisor import Supervisor
+from firmware_py.vision.camera_model import CameraConfig
+from firmware_py.vision.target_view import TargetViewError, load_target_view
+from hil_sim.plant import Unicycle
+from hil_sim.render import Renderer, make_rendered_source
+from hil_sim.render_config import RenderConfig, SceneConfig
+from hil_sim.sensor import BearingSensor
+from hil_sim.world import LandmarkWorld
+
+
+@dataclass
+class Transport:
+    """What the loop needs from the outside world.
+
+    estimator: None (use the real estimator) or a replacement (metric simulation).
+    rng:       the estimator's Generator (seeded from the transport seed).
+    phi1:      the true initial heading, rad (sim only; for ``phi1_mode: known``).
+    truth:     callable returning the true pose (x m, z m, phi rad) (sim only).
+    """
+
+    driver: BaseDriver
+    source: BearingSource
+    target: BearingFrame
+    rng: np.random.Generator
+    estimator: Callable | None = None
+    phi1: float | None = None
+    truth: Callable[[], tuple[float, float, float]] | None = None
+
+    def close(self) -> None:
+        for closer in (self.driver.close, self.source.close):
+            try:
+                closer()
+            except Exception:  # noqa: BLE001 - closing must not mask the run's result
+                pass
+
+
+def target_view(cfg: Tt1dConfig) -> BearingFrame | None:
+    """The taught target view of ``target.view_file`` (None: not configured); raises
+    ConfigError naming the key when the file is unusable."""
+    if cfg.target.view_file is None:
+        return None
+    try:
+        return load_target_view(cfg.target.view_file)
+    except TargetViewError as exc:
+        raise ConfigError("target.view_file", [str(exc)]) from None
+
+
+def build_transport(cfg: Tt1dConfig, clock: Clock) -> Transport:
+    """Build the transport of a validated configuration on `clock`."""
+    t = cfg.transport
+    target = target_view(cfg)
+    if t.kind == "sim":
+        return _build_sim(cfg, clock, target)
+    if t.kind in ("can", "mavlink"):
+        if target is None:
+            how = (" (`tt1d hil` sets it to the view the simulator measures)" if t.hil
+                   else "")
+            raise DriverError(f"transport {t.kind!r} needs target.view_file{how}")
+        if t.kind == "can":
+            from drivers.odrive_can import OdriveCanDriver
+            driver = OdriveCanDriver(t.can, cfg.robot)
+        else:
+            from drivers.mavlink_rover import MavlinkRoverDriver
+            driver = MavlinkRoverDriver(t.mavlink)
+        try:
+            source = BearingUdpSource(t.bearing_udp, clock=clock.now)
+        except OSError as exc:
+            raise DriverError(f"cannot listen for bearing frames on {t.bearing_udp.host}:"
+                              f"{t.bearing_udp.port}: {exc}") from None
+        seed = np.random.SeedSequence(t.seed).spawn(1)[0]  # t.seed None: OS entropy
+        return Transport(driver=driver, source=source, target=target,
+                         rng=np.random.default_rng(seed))
+    raise DriverError(f"unknown transport kind {t.kind!r}")  # pragma: no cover - validated
+
+
+def _build_sim(cfg: Tt1dConfig, clock: Clock, target: BearingFrame | None) -> Transport:
+    t = cfg.transport
+    x, z, phi_deg = t.initial_pose
+    c1 = (float(x), float(z), math.radians(phi_deg))
+    world_ss, sensor_ss, est_ss = np.random.SeedSequence(int(t.seed)).spawn(3)
+    world = LandmarkWorld.random(np.random.default_rng(world_ss), t.world,
+                                 path=[c1[:2], (0.0, 0.0)])
+    sensor = BearingSensor(world, t.sensor, np.random.default_rng(sensor_ss))
+    plant = Unicycle(c1, t.plant)
+    base = FakeBase(arm_polls=t.arm_polls, plant=plant)
+    source = SensorBearingSource(sensor, lambda: plant.pose, clock, rate_hz=t.frame_rate_hz,
+                                 latency=t.frame_latency)
+    if target is None:
+        target = sensor.measure((0.0, 0.0, 0.0), stamp=0.0, outliers=False)
+    estimator = None
+    if t.tensor == "metric":
+        def estimator(theta1, theta2, theta3):  # noqa: ARG001 - ground truth replaces them
+            return TensorEstimate.from_metric(metric_tensor(c1, plant.pose))
+    return Transport(driver=base, source=source, target=target,
+                     rng=np.random.default_rng(est_ss), estimator=estimator, phi1=c1[2],
+                     truth=lambda: plant.pose)
+
+
+def make_clock(cfg: Tt1dConfig) -> Clock:
+    """The loop clock: real monotonic, or scaled (loop.time_scale != 1: the in-process
+    simulator, or a HIL simulator peer running at the same scale)."""
+    if cfg.loop.time_scale != 1.0:
+        return ScaledClock(cfg.loop.time_scale, spin_s=cfg.loop.spin_s)
+    return MonotonicClock(cfg.loop.spin_s)
+
+
+@dataclass
+class Built:
+    """A run ready to start: its loop, the transport it drives and its record."""
+
+    loop: FirmwareLoop
+    transport: Transport
+    record: RunRecord | None
+
+
+def build_loop(cfg: Tt1dConfig, *, clock: Clock | None = None,
+               transport: Transport | None = None, record: RunRecord | bool | None = None,
+               config_dump: dict | None = None, record_threaded: bool = True,
+               record_name: str = "run", source: BearingSource | None = None,
+               target: BearingFrame | None = None) -> Built:
+    """Everything of a run from a validated config: transport (built from the config
+    unless given), controller, supervisor, estimator, run record
+    (``<root_dir>/<date-time>-<record_name>/``; ``record`` None: as configured, or a
+    `RunRecord` to use), e-stop
+    file input, and the `FirmwareLoop` tying them together. ``source`` / ``target``
+    replace the transport's bearing source (closed) and target view: the rendered camera
+    and the view taught from it (`tt1d hil --camera rendered`)."""
+    clock = clock or make_clock(cfg)
+    transport = transport or build_transport(cfg, clock)
+    if source is not None:
+        try:
+            transport.source.close()
+        except Exception:  # noqa: BLE001 - the replaced source is not used
+            pass
+        transport.source = source
+    if target is not None:
+        transport.target = target
+    phi1 = transport.phi1 if cfg.controller.phi1_mode == "known" else None
+    controller = HomingController(cfg.controller, phi1=phi1)
+    supervisor = Supervisor(cfg.robot, cfg.supervisor, max_frame_age=cfg.loop.max_frame_age)
+    estimator = transport.estimator or OnlineEstimator(cfg.estimation, transport.rng)
+    rec = record if isinstance(record, RunRecord) else None
+    if rec is None and (cfg.logging.record if record is None else record):
+        rec = RunRecord.create(cfg.logging.root_dir, config_dump or resolved(cfg),
+                               name=record_name, flush_interval=cfg.logging.flush_interval,
+                               threaded=record_threaded)
+    estops = []
+    if cfg.supervisor.estop_file:
+        path = Path(cfg.supervisor.estop_file)
+        estops.append(lambda: f"e-stop file {path} exists" if path.exists() else None)
+    loop = FirmwareLoop(config=cfg.loop, supervisor=supervisor, controller=controller,
+                        driver=transport.driver, source=transport.source,
+                        target=transport.target, clock=clock, estimator=estimator,
+                        record=rec, estops=estops)
+    return Built(loop=loop, transport=transport, record=rec)
+
+
+@dataclass
+class RenderedHil:
+    """A firmware loop whose bearings come from rendered images (see `build_rendered_loop`)."""
+
+    loop: FirmwareLoop
+    plant: Unicycle
+    base: FakeBase
+    source: BearingSource     # firmware_py.vision.frontend.VisionBearingSource
+    renderer: Renderer
+    target: object            # firmware_py.vision.target_view.TargetView
+
+
+def build_rendered_loop(cfg: Tt1dConfig, initial_pose, *, clock: Clock,
+                        scene: SceneConfig | None = None, camera: CameraConfig | None = None,
+                        render: RenderConfig | None = None, frontend=None, target=None,
+                        frame_period: float | None = None, seed: int = 0, grabber=None,
+                        record: RunRecord | None = None) -> RenderedHil:
+    """The full image path in the simulator: plant -> rendered image -> front end ->
+    triplets -> estimator -> controller -> supervisor -> FakeBase driving the plant.
+
+    cfg: robot, controller, estimation, loop, supervisor, the sim transport's plant /
+    arm_polls, and the vision sections camera, vision, render, scene unless overridden by
+    the keyword arguments; initial_pose (x m, z m, phi rad). Without `target`, the target
+    is taught at the origin from 3 rendered frames (teach by showing). `frame_period` (s,
+    default 1 / render.frame_rate_hz) is the camera period on `clock`. `grabber` replaces
+    the rendered camera (bad-camera tests); `record`: an optional run record."""
+    render_ss, est_ss = np.random.SeedSequence(int(seed)).spawn(2)
+    t = cfg.transport
+    plant = Unicycle(tuple(float(p) for p in initial_pose), getattr(t, "plant", None))
+    rendered = make_rendered_source(cfg, lambda: plant.pose, clock=clock, seed=render_ss,
+                                    target=target, scene=scene, camera=camera, render=render,
+                                    frontend=frontend, frame_period=frame_period)
+    source = rendered.source
+    if grabber is not None:
+        source = type(source)(grabber, source.frontend)
+    base = FakeBase(arm_polls=getattr(t, "arm_polls", 3), plant=plant)
+    transport = Transport(driver=base, source=source, target=source.target_frame,
+                          rng=np.random.default_rng(est_ss), phi1=float(initial_pose[2]),
+                          truth=lambda: plant.pose)
+    built = build_loop(cfg, clock=clock, transport=transport, record=record or False)
+    return RenderedHil(built.loop, plant, base, source, rendered.renderer, rendered.target)
