@@ -18,6 +18,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import contextlib  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import sys  # noqa: E402
@@ -54,7 +55,8 @@ def make_trial(rng, n, outlier_ratio, noise_deg):
     a = rng.uniform(-math.pi, math.pi)
     c1 = (d * math.sin(a), d * math.cos(a), rng.uniform(-math.pi, math.pi))
     f = rng.uniform(0.2, 0.8)
-    c2 = (c1[0] * f + rng.normal(0, 1), c1[1] * f + rng.normal(0, 1), rng.uniform(-math.pi, math.pi))
+    c2 = (c1[0] * f + rng.normal(0, 1), c1[1] * f + rng.normal(0, 1),
+          rng.uniform(-math.pi, math.pi))
     world = LandmarkWorld.random(rng, WorldConfig(landmarks=n, min_radius=10.0, max_radius=30.0,
                                                   clearance=1.0),
                                  path=np.array([c1[:2], c2[:2], (0.0, 0.0)]))
@@ -75,7 +77,10 @@ def angle_deg(a, b) -> float:
     return math.degrees(math.acos(min(1.0, c)))
 
 
-def loop_ransac(theta1, theta2, theta3, rng, thr=math.radians(2.0), confidence=0.999,
+THRESHOLD_RAD = math.radians(2.0)
+
+
+def loop_ransac(theta1, theta2, theta3, rng, thr=THRESHOLD_RAD, confidence=0.999,
                 max_iterations=2000):
     """The baseline: one hypothesis at a time in a Python loop (5-triplet samples in the
     calibrated subspace, transfer-error inliers), then a least-squares refit."""
@@ -143,10 +148,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.trials < 1 or args.goal_trials < 1:
         ap.error("trials must be >= 1")
-    try:
+    with contextlib.suppress(AttributeError, OSError):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
-    except (AttributeError, OSError):
-        pass
     goal_cells = {(g[0], g[1], g[2]) for g in GOALS}
     rows = []
     for n in GRID_N:
@@ -174,7 +177,8 @@ def main(argv=None) -> int:
               f"{r['median_ms']:>7.3f} {r['p99_ms']:>7.3f} {100 * r['success']:>7.1f}% "
               f"{r['median_angle_deg']:>8.3f} {r['p99_angle_deg']:>8.3f}")
         if "speedup" in r:
-            print(f"      baseline per-hypothesis loop RANSAC: median {r['baseline_median_ms']:.3f} ms"
+            print("      baseline per-hypothesis loop RANSAC: "
+                  f"median {r['baseline_median_ms']:.3f} ms"
                   f" -> vectorised is {r['speedup']:.1f}x faster")
     for g in goals:
         print(f"goal {g['cell']}: median <= {g['median_ms_goal']} ms, p99 <= {g['p99_ms_goal']} ms,"

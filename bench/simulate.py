@@ -107,7 +107,8 @@ def main(argv=None) -> int:
               f"{s['sim_s_per_wall_s']:14.1f}{s['wall_s_for_160s']:18.3f}")
     for name, s in result.get("acceptance", {}).items():
         print(f"\n{name}: {s['runs']} runs, pass={s['pass']}, all done={s['all_done']}")
-        print(f"  worst |x|,|z| {s['worst_xz_cm']:.4f} cm, worst |phi| {s['worst_phi_deg']:.4f} deg;"
+        print(f"  worst |x|,|z| {s['worst_xz_cm']:.4f} cm, "
+              f"worst |phi| {s['worst_phi_deg']:.4f} deg;"
               f" |p| cm min {s['err_cm_min']:.3f} median {s['err_cm_median']:.3f}"
               f" p90 {s['err_cm_p90']:.3f} max {s['err_cm_max']:.3f}")
     return 0

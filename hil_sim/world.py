@@ -53,7 +53,7 @@ def distance_to_polyline(points: np.ndarray, path: np.ndarray) -> np.ndarray:
     if path.shape[0] == 1:
         return np.linalg.norm(pts - path[0], axis=1)
     best = np.full(pts.shape[0], np.inf)
-    for a, b in zip(path[:-1], path[1:]):
+    for a, b in zip(path[:-1], path[1:], strict=True):
         ab = b - a
         den = float(ab @ ab)
         s = np.zeros(pts.shape[0]) if den == 0.0 else np.clip((pts - a) @ ab / den, 0.0, 1.0)

@@ -34,7 +34,8 @@ class Scripted:
 
     def step(self, t, est):
         self.seen.append((t, est))
-        law = "bounded" if self.bounded_after is not None and t >= self.bounded_after else "decoupling"
+        bounded = self.bounded_after is not None and t >= self.bounded_after
+        law = "bounded" if bounded else "decoupling"
         v = self.v if self.out_v is None else self.out_v(t)
         return Out(v, self.w, "position" if t < 2 else "orientation", t >= self.t_end,
                    est is not None and est.trustworthy, {"law": law, "y1": t})
@@ -49,7 +50,8 @@ def test_metric_mode_feeds_eq3_and_integrates_exactly():
     np.testing.assert_allclose(r.final, arc_step(c1, 0.2, 0.05, 3.0), atol=1e-12)
     t, est = ctl.seen[7]
     pose = r.trace.pose[7]
-    np.testing.assert_allclose(est.tensor, metric_tensor(c1, pose) / np.linalg.norm(metric_tensor(c1, pose)))
+    T = metric_tensor(c1, pose)
+    np.testing.assert_allclose(est.tensor, T / np.linalg.norm(T))
     assert est.sign_known and t == pytest.approx(0.7)
     assert r.switch_time == pytest.approx(1.0)
     assert r.phase_durations["position"] == pytest.approx(2.0)

@@ -104,7 +104,7 @@ def test_eq7_matches_finite_differences_of_eq3(c1):
         v, w = rng.uniform(-1, 1), rng.uniform(-1, 1)
         h = 1e-6
 
-        def moved(s):  # pose after moving s seconds with (v, w) from c2, first order exact
+        def moved(s, c2=c2, v=v, w=w):  # pose after s seconds with (v, w) from c2
             return (c2[0] - v * math.sin(c2[2]) * s, c2[1] + v * math.cos(c2[2]) * s,
                     c2[2] + w * s)
 
@@ -242,7 +242,7 @@ def test_short_baselines_report_worse_conditioning_than_long_ones():
         vals = [estimate_tensor(*scene(rng, c1, c2, noise_deg=0.2, outlier_ratio=0.2)[0],
                                 rng=rng).degeneracy for _ in range(8)]
         medians.append(float(np.median(vals)))
-    assert all(a >= b for a, b in zip(medians, medians[1:])), medians
+    assert all(a >= b for a, b in zip(medians, medians[1:], strict=False)), medians
     assert medians[0] > 0.6 and medians[-1] < 0.1, medians
     c2 = (c1[0] + 2.4, c1[1] + 3.2, c1[2])
     assert estimate_tensor(*scene(rng, c1, c2, noise_deg=0.2)[0], rng=rng).trustworthy

@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from firmware_py.core.angles import wrap_array
 from firmware_py.core.frames import BearingFrame
 from firmware_py.core.tensor import bearings_of_points
 from hil_sim.sensor import BearingSensor, SensorConfig
@@ -96,26 +97,29 @@ def test_noise_statistics_and_seeding():
 
 
 def test_outliers_are_wrong_matches_at_the_configured_ratio():
-    w = LandmarkWorld.random(np.random.default_rng(2), PAPER_SCENE.model_copy(update={"landmarks": 2000}))
+    w = LandmarkWorld.random(np.random.default_rng(2),
+                             PAPER_SCENE.model_copy(update={"landmarks": 2000}))
     pose = (0.0, -10.0, 0.0)
     s = BearingSensor(w, SensorConfig(noise_deg=0.1, outlier_ratio=0.2), np.random.default_rng(4))
     f = s.measure(pose)
-    err = np.degrees(np.abs(np.angle(np.exp(1j * (f.bearings - bearings_of_points(pose, w.points))))))
+    err = np.degrees(np.abs(wrap_array(f.bearings - bearings_of_points(pose, w.points))))
     wrong = err > 2.0
     assert len(f) == 2000
     assert 0.17 < wrong.mean() < 0.23
     # outliers=False: noise only
     g = s.measure(pose, outliers=False)
-    err = np.degrees(np.abs(np.angle(np.exp(1j * (g.bearings - bearings_of_points(pose, w.points))))))
+    err = np.degrees(np.abs(wrap_array(g.bearings - bearings_of_points(pose, w.points))))
     assert err.max() < 1.0
 
 
 def test_dropouts_and_range():
-    w = LandmarkWorld.from_points([(0.0, 5.0), (0.0, 20.0), (3.0, 0.0), (0.0, 0.5)], ids=[10, 11, 12, 13])
+    w = LandmarkWorld.from_points([(0.0, 5.0), (0.0, 20.0), (3.0, 0.0), (0.0, 0.5)],
+                                  ids=[10, 11, 12, 13])
     f = BearingSensor(w, SensorConfig(max_range=10.0, min_range=1.0)).measure((0.0, 0.0, 0.0))
     np.testing.assert_array_equal(f.ids, [10, 12])
     np.testing.assert_allclose(f.bearings, [0.0, math.pi / 2])
-    big = LandmarkWorld.random(np.random.default_rng(0), PAPER_SCENE.model_copy(update={"landmarks": 1000}))
+    big = LandmarkWorld.random(np.random.default_rng(0),
+                               PAPER_SCENE.model_copy(update={"landmarks": 1000}))
     s = BearingSensor(big, SensorConfig(dropout_ratio=0.3), np.random.default_rng(1))
     n = len(s.measure((0.0, 0.0, 0.0)))
     assert 650 < n < 750

@@ -160,7 +160,7 @@ class LoggingConfig(BaseModel):
     record: bool = True
     level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     flush_interval: float = Field(default=1.0, gt=0.0, le=1.0)
-    lock_file: str = "/tmp/tt1d.lock"
+    lock_file: str = "/tmp/tt1d.lock"  # noqa: S108 - an flock target, not a data file
 
 
 class Tt1dConfig(BaseModel):

@@ -79,9 +79,9 @@ def write_figures(results: Sequence[SimulationResult], out_dir, dpi: int = 110) 
     fig, axes = plt.subplots(3, 1, figsize=(6, 6), sharex=True)
     for i, r in enumerate(runs):
         tr = r.trace
-        for ax, col, scale in zip(axes, range(3), (1.0, 1.0, 180.0 / np.pi)):
+        for ax, col, scale in zip(axes, range(3), (1.0, 1.0, 180.0 / np.pi), strict=True):
             ax.plot(tr.t, tr.pose[:, col] * scale, styles[i % 4], label=_label(r))
-    for ax, name in zip(axes, ("x (m)", "z (m)", "phi (deg)")):
+    for ax, name in zip(axes, ("x (m)", "z (m)", "phi (deg)"), strict=True):
         ax.set_ylabel(name)
         ax.grid(True, alpha=0.3)
     axes[-1].set_xlabel("t (s)")
@@ -128,7 +128,7 @@ def write_figures(results: Sequence[SimulationResult], out_dir, dpi: int = 110) 
         tr = r.trace
         true = _flat(tr.normalised("true"))
         est = _flat(tr.normalised("est")) if r.tensor == "bearings" else None
-        for ax, name in zip(axes.ravel(), ("111", "112", "121", "122")):
+        for ax, name in zip(axes.ravel(), ("111", "112", "121", "122"), strict=True):
             line, = ax.plot(tr.t, true[:, IDX[name]], styles[i % 4], label=_label(r))
             if est is not None:
                 ax.plot(tr.t, est[:, IDX[name]], ".", ms=1.5, color=line.get_color(), alpha=0.5)

@@ -15,6 +15,7 @@ run directory.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import sys
@@ -75,7 +76,7 @@ def render(run_dir, out_dir=None) -> list[Path]:
 
     # tensor elements (paper Fig. of the normalised tensor)
     fig, axes = plt.subplots(2, 4, figsize=(12, 5), sharex=True)
-    for ax, name in zip(axes.ravel(), TENSOR_NAMES):
+    for ax, name in zip(axes.ravel(), TENSOR_NAMES, strict=True):
         _shade_phases(ax, t, phase)
         ax.plot(t, col.get(name, np.full(t.shape, np.nan)), lw=1)
         ax.set_title(name, fontsize=9)
@@ -140,10 +141,8 @@ def render(run_dir, out_dir=None) -> list[Path]:
 
     # timing histograms
     summary = {}
-    try:
+    with contextlib.suppress(OSError, json.JSONDecodeError):
         summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError):
-        pass
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for ax, name, label in ((axes[0], "jitter_ms", "wake-up jitter"),
                             (axes[1], "compute_ms", "cycle compute time")):

@@ -26,6 +26,7 @@ the same driver is built either way and never gets the simulator's ground truth
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -54,6 +55,8 @@ from hil_sim.render_config import RenderConfig, SceneConfig
 from hil_sim.sensor import BearingSensor
 from hil_sim.world import LandmarkWorld
 
+log = logging.getLogger("tt1d.wiring")
+
 
 @dataclass
 class Transport:
@@ -77,8 +80,8 @@ class Transport:
         for closer in (self.driver.close, self.source.close):
             try:
                 closer()
-            except Exception:  # noqa: BLE001 - closing must not mask the run's result
-                pass
+            except Exception as exc:  # noqa: BLE001 - closing must not mask the run's result
+                log.warning("closing the transport: %s: %s", type(exc).__name__, exc)
 
 
 def target_view(cfg: Tt1dConfig) -> BearingFrame | None:
@@ -177,8 +180,8 @@ def build_loop(cfg: Tt1dConfig, *, clock: Clock | None = None,
     if source is not None:
         try:
             transport.source.close()
-        except Exception:  # noqa: BLE001 - the replaced source is not used
-            pass
+        except Exception as exc:  # noqa: BLE001 - the replaced source is not used
+            log.warning("closing the replaced bearing source: %s: %s", type(exc).__name__, exc)
         transport.source = source
     if target is not None:
         transport.target = target

@@ -236,7 +236,9 @@ class _Design:
     @staticmethod
     def build(theta1, theta2, theta3) -> "_Design":
         u, v, w = (bearing_vectors(t) for t in (theta1, theta2, theta3))
-        perp = lambda x: np.stack([x[:, 1], -x[:, 0]], axis=-1)  # d/dtheta (sin, cos)
+        def perp(x):  # d/dtheta of (sin, cos)
+            return np.stack([x[:, 1], -x[:, 0]], axis=-1)
+
         A = _rows(u, v, w)
         G = np.stack([_rows(perp(u), v, w), _rows(u, perp(v), w), _rows(u, v, perp(w))])
         return _Design(A, G, theta1, theta2, theta3)
@@ -392,7 +394,8 @@ def _refine(design: _Design, B: np.ndarray, dist: np.ndarray, thr_max: float,
         if fitted < d - 1:
             break
         gi = g[inliers]
-        M = AB[inliers] / np.maximum(gi, 0.1 * float(np.partition(gi, gi.size // 2)[gi.size // 2]))[:, None]
+        g_floor = 0.1 * float(np.partition(gi, gi.size // 2)[gi.size // 2])
+        M = AB[inliers] / np.maximum(gi, g_floor)[:, None]
         # One eigen-decomposition of the 6 x 6 normal matrix gives both the weighted
         # least-squares solution (smallest eigenvector) and the leverages below.
         lam, vec = np.linalg.eigh(M.T @ M)

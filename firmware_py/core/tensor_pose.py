@@ -200,7 +200,7 @@ def cheirality_score(cand: Candidate, theta1, theta2, theta3) -> float:
     normal_eq = np.zeros((n, 2, 2))
     rhs = np.zeros((n, 2))
     dirs = []
-    for (x, z, phi), ang in zip(poses, th):
+    for (x, z, phi), ang in zip(poses, th, strict=True):
         c, s = math.cos(phi), math.sin(phi)
         dx = c * np.sin(ang) - s * np.cos(ang)
         dz = s * np.sin(ang) + c * np.cos(ang)
