@@ -143,3 +143,13 @@ def test_second_instance_exits_1(tmp_path, capsys):
                              journald=False))
     assert code == 1
     assert not (tmp_path / "runs").exists()
+
+
+def test_check_config_without_a_file_checks_the_embedded_default(capsys):
+    from firmware_py.app.cli import main
+
+    assert main(["check-config"]) == 0
+    assert capsys.readouterr().out.strip() == "<embedded default.yaml>: OK"
+    assert main(["check-config", "--print"]) == 0
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert validate_config(printed) == load_config(None)
