@@ -11,6 +11,10 @@ Two kinds of driver plug into the loop (`firmware_py.runtime.loop`):
 Every method is non-blocking: the loop calls them once per cycle and must never
 wait on I/O. Transport details (CAN, MAVLink, UDP, camera) live in one module per
 transport beside this one.
+
+Optional capabilities are declared here with a default, so the loop never has to ask
+whether a driver has them: `BearingSource.status` / `BearingSource.reason` (None: the
+source does not report its state) and `BaseDriver.notify` (does nothing).
 """
 
 from __future__ import annotations
@@ -20,6 +24,10 @@ import math
 from dataclasses import dataclass, field
 
 from firmware_py.core.frames import BearingFrame
+
+#: Severities of `BaseDriver.notify`, on the syslog / MAV_SEVERITY scale (0 emergency .. 7 debug).
+NOTIFY_SEVERITY_ERROR = 3
+NOTIFY_SEVERITY_INFO = 6
 
 
 class DriverError(RuntimeError):
@@ -33,7 +41,19 @@ class BearingSource(abc.ABC):
     def poll(self) -> BearingFrame | None:
         """Return the newest frame received since the last call, or None. Never blocks."""
 
-    def close(self) -> None:  # noqa: B027 - optional hook
+    @property
+    def status(self) -> str | None:
+        """What the last `poll` saw, machine-readable ("ok", "black_image", ...).
+        Default None: the source does not report a state."""
+        return None
+
+    @property
+    def reason(self) -> str | None:
+        """Human-readable account of `status` ("" or None when there is nothing to say).
+        Default None."""
+        return None
+
+    def close(self) -> None:  # noqa: B027 - optional hook, nothing to release by default
         """Release resources."""
 
 
@@ -82,5 +102,11 @@ class BaseDriver(abc.ABC):
     def stop(self) -> None:
         """Zero velocity, then disable (idle / hold). Must never raise."""
 
-    def close(self) -> None:  # noqa: B027 - optional hook
+    def notify(  # noqa: B027 - optional hook, no operator channel by default
+            self, text: str, severity: int = NOTIFY_SEVERITY_INFO) -> None:
+        """Tell the operator (e.g. STATUSTEXT to a ground station) `text`, with `severity`
+        on the syslog scale (`NOTIFY_SEVERITY_ERROR` for a fault). Must not block. Default:
+        nothing (a base without an operator channel)."""
+
+    def close(self) -> None:  # noqa: B027 - optional hook, nothing to release by default
         """Release the transport (after `stop`)."""

@@ -19,6 +19,7 @@ a status, so the loop holds with zero command).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -67,7 +68,7 @@ class _DirectoryReader:
         self.loop = loop
         self.i = 0
 
-    def isOpened(self) -> bool:  # noqa: N802 - mirrors cv2.VideoCapture
+    def isOpened(self) -> bool:  # mirrors cv2.VideoCapture
         return bool(self.files)
 
     def read(self):
@@ -159,10 +160,8 @@ class CameraCapture:
             self._thread.join(timeout=2.0)
         self._thread = None
         if self._cap is not None:
-            try:
+            with contextlib.suppress(Exception):   # releasing must never raise
                 self._cap.release()
-            except Exception:  # noqa: BLE001 - releasing must never raise
-                pass
             self._cap = None
 
     def __enter__(self):

@@ -194,7 +194,7 @@ def decode(msg: can.Message) -> CanSimpleMessage:
                              f"got {len(data)}")
     try:
         values = msg_def.decode(data, decode_choices=False) if msg_def.signals else {}
-    except Exception as exc:  # cantools raises several types on bad data
+    except Exception as exc:  # noqa: BLE001 - cantools raises several types on bad data
         raise CanSimpleError("decode", f"{MESSAGE_NAMES[cmd]}: {exc}") from None
     for name, value in values.items():
         if isinstance(value, float) and not math.isfinite(value):
@@ -206,7 +206,8 @@ def decode(msg: can.Message) -> CanSimpleMessage:
 
 def set_input_vel(node_id: int, vel: float, torque_ff: float = 0.0) -> can.Message:
     """Set_Input_Vel: motor velocity set-point (rev/s) and torque feed-forward (Nm)."""
-    return encode(node_id, Cmd.SET_INPUT_VEL, Input_Vel=float(vel), Input_Torque_FF=float(torque_ff))
+    return encode(node_id, Cmd.SET_INPUT_VEL, Input_Vel=float(vel),
+                  Input_Torque_FF=float(torque_ff))
 
 
 def set_axis_state(node_id: int, state: int) -> can.Message:

@@ -12,12 +12,10 @@ Everything is non-blocking: `arm(now)` and `poll(now)` advance a small state mac
 (wait heartbeat -> set GUIDED -> arm -> confirm by heartbeat -> ready) on the loop's
 clock `now` (s); no call waits on I/O.
 
-Frame mapping (docs/mavlink.md, tested in tests/test_mavlink_rover.py):
-* paper: v along the body forward axis (m/s); w = phi' > 0 turns counter-clockwise seen
-  from above (NOTES §1, drivers.base).
-* MAVLink body frame FRD / NED: yaw rate > 0 turns clockwise seen from above (heading
-  towards east from north). Hence vx = v, vy = 0, yaw_rate = -w.
-* world: north = z, east = x, yaw = -phi (`pose_to_ned` / `ned_to_pose`).
+The encodings and the frame mapping (vx = v, yaw_rate = -w; north = z, east = x,
+yaw = -phi) live in `drivers.mavlink_protocol`, the .tlog writer in
+`drivers.mavlink_tlog`; this module holds the configuration section
+(`MavlinkTransportConfig`), `open_connection` and the driver.
 
 Supported autopilot: ArduPilot Rover only (MAV_AUTOPILOT_ARDUPILOTMEGA with
 MAV_TYPE_GROUND_ROVER). Any other vehicle is refused with a clear error: PX4's
@@ -27,97 +25,37 @@ control law's w would be lost.
 
 from __future__ import annotations
 
+import contextlib
 import math
-import os
 import re
-import struct
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from drivers.base import BaseDriver, BaseFeedback, DriverError
-from firmware_py.core.angles import wrap
-
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402  (MAVLINK20 must be set before the import)
-
-
-def ensure_mavlink2():
-    """Make pymavlink's active dialect MAVLink 2 (even if imported earlier without
-    MAVLINK20) and return the dialect module."""
-    if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
-        os.environ["MAVLINK20"] = "1"
-        mavutil.set_dialect(mavutil.current_dialect)
-    return mavutil.mavlink
-
+from drivers.base import NOTIFY_SEVERITY_INFO, BaseDriver, BaseFeedback, DriverError
+from drivers.mavlink_protocol import (
+    ROVER_MODES,
+    STATUSTEXT_LEN,
+    TYPE_MASK_VELOCITY_YAW_RATE,
+    body_ned_command,
+    drain,
+    ensure_mavlink2,
+    enum_name,
+    mavutil,  # pymavlink, imported there once MAVLINK20 is set
+    mode_name,
+    ned_to_pose,
+    paper_velocity,
+    result_name,
+)
+from drivers.mavlink_tlog import TlogWriter
 
 mavlink = ensure_mavlink2()
-
-#: ArduPilot Rover custom modes (ArduPilot Rover/mode.h).
-ROVER_MODES: dict[str, int] = {
-    "MANUAL": 0, "ACRO": 1, "STEERING": 3, "HOLD": 4, "LOITER": 5, "FOLLOW": 6,
-    "SIMPLE": 7, "DOCK": 8, "CIRCLE": 9, "AUTO": 10, "RTL": 11, "SMART_RTL": 12,
-    "GUIDED": 15, "INITIALISING": 16,
-}
-ROVER_MODE_NAMES: dict[int, str] = {v: k for k, v in ROVER_MODES.items()}
-
-#: POSITION_TARGET_TYPEMASK "velocity + yaw rate": ignore x, y, z, vz, afx, afy, afz, yaw
-#: (1 + 2 + 4 + 32 + 64 + 128 + 256 + 1024 = 1511 = 0x5E7; Rover's documented "Vel+Yaw Rate").
-TYPE_MASK_VELOCITY_YAW_RATE = (
-    mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
-)
 
 #: COMMAND_ACK results that end an attempt (no retry): the vehicle said no.
 _REFUSALS = (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_FAILED,
              mavlink.MAV_RESULT_UNSUPPORTED)
-_MAX_MESSAGES_PER_POLL = 2000
-STATUSTEXT_LEN = 50
-
-
-def result_name(result: int) -> str:
-    """'DENIED' for MAV_RESULT_DENIED, etc."""
-    entry = mavlink.enums["MAV_RESULT"].get(int(result))
-    return entry.name.replace("MAV_RESULT_", "") if entry else f"result {result}"
-
-
-def enum_name(enum: str, value: int, prefix: str) -> str:
-    entry = mavlink.enums[enum].get(int(value))
-    return entry.name.replace(prefix, "") if entry else str(value)
-
-
-def mode_name(custom_mode: int) -> str:
-    """Rover mode name of a custom mode number ('GUIDED' for 15, 'mode 42' if unknown)."""
-    return ROVER_MODE_NAMES.get(int(custom_mode), f"mode {custom_mode}")
-
-
-# --------------------------------------------------------------------- frame mapping
-def body_ned_command(v: float, w: float) -> tuple[float, float]:
-    """Paper (v m/s, w rad/s CCW from above) -> MAVLink BODY_NED (vx m/s, yaw_rate rad/s,
-    clockwise from above). Non-finite values mean zero."""
-    v = float(v) if math.isfinite(v) else 0.0
-    w = float(w) if math.isfinite(w) else 0.0
-    return v, -w
-
-
-def paper_velocity(vx_forward: float, yaw_rate: float) -> tuple[float, float]:
-    """Inverse of `body_ned_command`: MAVLink (forward m/s, yaw rate rad/s) -> (v, w)."""
-    return float(vx_forward), -float(yaw_rate)
-
-
-def pose_to_ned(x: float, z: float, phi: float) -> tuple[float, float, float]:
-    """Paper pose (x m, z m, phi rad) -> (north m, east m, yaw rad in (-pi, pi])."""
-    yaw = -phi
-    return float(z), float(x), wrap(yaw)
-
-
-def ned_to_pose(north: float, east: float, yaw: float) -> tuple[float, float, float]:
-    """(north m, east m, yaw rad) -> paper pose (x m, z m, phi rad)."""
-    return float(east), float(north), -float(yaw)
 
 
 # --------------------------------------------------------------------- configuration
@@ -204,7 +142,7 @@ def open_connection(config: MavlinkTransportConfig):
         conn = mavutil.mavlink_connection(
             config.connection, baud=config.baud, source_system=config.source_system,
             source_component=config.source_component, retries=1, reconnect_delay=0.2)
-    except Exception as exc:  # socket/serial errors come in many types
+    except Exception as exc:  # noqa: BLE001 - socket, serial and pymavlink's own errors
         raise DriverError(f"cannot open MAVLink connection {config.connection!r}: {exc}") from None
     # this link speaks MAVLink 2 from the first byte (no auto-detection)
     conn.first_byte = False
@@ -213,86 +151,6 @@ def open_connection(config: MavlinkTransportConfig):
         conn.setup_signing(config.signing_secret, sign_outgoing=True,
                            allow_unsigned_callback=None, link_id=config.signing_link_id)
     return conn
-
-
-class TlogWriter:
-    """Writes a .tlog: each record is an 8-byte big-endian time (us since the epoch)
-    followed by one MAVLink packet, the format mavlogdump.py and MAVExplorer read."""
-
-    def __init__(self, path: str, wall_clock: Callable[[], float] = time.time):
-        try:
-            self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
-        except OSError as exc:
-            raise DriverError(f"cannot write tlog {path!r}: {exc}") from None
-        self._clock = wall_clock
-        self.records = 0
-
-    def write(self, packet: bytes) -> None:
-        if self._file is None or not packet:
-            return
-        usec = int(self._clock() * 1.0e6) & ~3
-        self._file.write(struct.pack(">Q", usec) + bytes(packet))
-        self.records += 1
-
-    def flush(self) -> None:
-        if self._file is not None:
-            self._file.flush()
-
-    def close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
-
-
-def _reset_parser(mav) -> int:
-    """Drop whatever the parser holds (an incomplete packet); returns the bytes dropped."""
-    dropped = mav.buf_len()
-    mav.buf = bytearray()
-    mav.buf_index = 0
-    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
-    return dropped
-
-
-def drain(conn, handle: Callable, limit: int = _MAX_MESSAGES_PER_POLL) -> int:
-    """Read every message pending on `conn` without blocking and pass each to
-    `handle(msg)` (BAD_DATA included); returns how many datagrams/messages were read.
-
-    UDP: a MAVLink packet never spans datagrams, so each datagram is parsed on its own
-    and an incomplete packet left by one (garbage, truncation) is dropped instead of
-    swallowing the next datagram's valid packets. Streams (TCP, serial) are parsed
-    continuously by pymavlink's `recv_msg`.
-    """
-    count = 0
-    if isinstance(conn, mavutil.mavudp):
-        while count < limit:
-            data = conn.recv()
-            if not data:
-                break
-            count += 1
-            mav = conn.mav
-            if mav.buf_len():
-                _reset_parser(mav)
-            try:
-                msgs = mav.parse_buffer(data) or []
-            except Exception:  # noqa: BLE001 - a corrupt packet must not kill the link
-                _reset_parser(mav)
-                continue
-            for msg in msgs:
-                if msg.get_type() != "BAD_DATA":
-                    conn.post_message(msg)
-                handle(msg)
-        return count
-    while count < limit:
-        try:
-            msg = conn.recv_msg()
-        except Exception:  # noqa: BLE001 - a corrupt packet must not kill the link
-            _reset_parser(conn.mav)
-            break
-        if msg is None:
-            break
-        count += 1
-        handle(msg)
-    return count
 
 
 # --------------------------------------------------------------------- driver
@@ -411,14 +269,12 @@ class MavlinkRoverDriver(BaseDriver):
         """Zero velocity, then ask for HOLD (fire and forget; never raises)."""
         if self._conn is None:
             return
-        try:
+        with contextlib.suppress(Exception):   # stop must never raise
             if self._hb_seen:
                 self._send_setpoint(0.0, 0.0, self._now)
                 self._send_command(mavlink.MAV_CMD_DO_SET_MODE,
                                    (float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED),
                                     float(self.config.hold_mode)), 0)
-        except Exception:  # noqa: BLE001 - stop must never raise
-            pass
         self._pending = None
         if self._state != CLOSED:
             self._state = STOPPED
@@ -428,10 +284,8 @@ class MavlinkRoverDriver(BaseDriver):
     def close(self) -> None:
         if self._conn is None:
             return
-        try:
+        with contextlib.suppress(Exception):   # the transport is dropped either way
             self._conn.close()
-        except Exception:  # noqa: BLE001
-            pass
         if self._tlog is not None:
             self._tlog.close()
             self._tlog = None
@@ -446,9 +300,10 @@ class MavlinkRoverDriver(BaseDriver):
         if self._state in (FAULT, STOPPED):
             self._state = IDLE if self._conn is not None else CLOSED
 
-    def notify(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
-        """Send STATUSTEXT (e.g. a phase change) for the ground station. Text longer than
-        50 bytes goes out in chunks (MAVLink 2 id / chunk_seq). Never raises."""
+    def notify(self, text: str, severity: int = NOTIFY_SEVERITY_INFO) -> None:
+        """Send STATUSTEXT (e.g. a phase change) for the ground station; severity is
+        MAV_SEVERITY (the syslog scale). Text longer than 50 bytes goes out in chunks
+        (MAVLink 2 id / chunk_seq). Never raises."""
         if self._conn is None:
             return
         data = str(text).encode("ascii", "replace")
@@ -457,11 +312,9 @@ class MavlinkRoverDriver(BaseDriver):
         if len(chunks) > 1:
             self._statustext_id = self._statustext_id % 65535 + 1
             msg_id = self._statustext_id
-        try:
+        with contextlib.suppress(Exception):   # a notification must never stop the caller
             for seq, chunk in enumerate(chunks):
                 self._conn.mav.statustext_send(int(severity), chunk, id=msg_id, chunk_seq=seq)
-        except Exception:  # noqa: BLE001
-            pass
 
     def feedback(self) -> BaseFeedback:
         v, w = math.nan, math.nan
@@ -561,10 +414,10 @@ class MavlinkRoverDriver(BaseDriver):
             self._ned = (float(msg.x), float(msg.y), float(msg.z))
             self._ned_vel = (float(msg.vx), float(msg.vy))
             self._lpos_t = now
-        elif mtype == "ODOMETRY":
-            if msg.child_frame_id in (mavlink.MAV_FRAME_BODY_FRD, mavlink.MAV_FRAME_BODY_NED):
-                self._odom_v, self._odom_w = paper_velocity(msg.vx, msg.yawspeed)
-                self._odom_t = now
+        elif mtype == "ODOMETRY" and msg.child_frame_id in (mavlink.MAV_FRAME_BODY_FRD,
+                                                            mavlink.MAV_FRAME_BODY_NED):
+            self._odom_v, self._odom_w = paper_velocity(msg.vx, msg.yawspeed)
+            self._odom_t = now
 
     def _on_heartbeat(self, msg, now: float) -> None:
         self._hb_seen = True
@@ -682,90 +535,3 @@ class MavlinkRoverDriver(BaseDriver):
                     self._state = READY
             elif now > self._deadline:
                 self._fault("no heartbeat confirming GUIDED and armed")
-
-
-# --------------------------------------------------------------------- command line
-def main(argv=None) -> int:
-    """Drive a constant (v, w) through the link: a smoke test and the cross-process test
-    controller. Prints one JSON line per event and per status period; exit 0 when the
-    run completes, 1 on a driver fault, 2 on bad usage."""
-    import argparse
-    import json
-
-    ap = argparse.ArgumentParser(prog="python -m drivers.mavlink_rover",
-                                 description=main.__doc__)
-    ap.add_argument("--connection", default=MavlinkTransportConfig().connection)
-    ap.add_argument("--signing-key", default=None)
-    ap.add_argument("--link-timeout", type=float, default=3.0)
-    ap.add_argument("--heartbeat-timeout", type=float, default=10.0)
-    ap.add_argument("--ack-timeout", type=float, default=1.0)
-    ap.add_argument("--v", type=float, default=0.0, help="forward speed, m/s")
-    ap.add_argument("--w", type=float, default=0.0, help="turn rate, rad/s (CCW from above)")
-    ap.add_argument("--rate", type=float, default=50.0, help="command rate, Hz")
-    ap.add_argument("--duration", type=float, default=5.0, help="s of driving once ready")
-    ap.add_argument("--max-time", type=float, default=60.0, help="hard limit on the run, s")
-    ap.add_argument("--notify", default=None, help="STATUSTEXT sent when ready")
-    ap.add_argument("--record-mavlink", default=None, metavar="FILE")
-    args = ap.parse_args(argv)
-    try:
-        cfg = MavlinkTransportConfig(connection=args.connection, signing_key=args.signing_key,
-                                     link_timeout=args.link_timeout,
-                                     heartbeat_timeout=args.heartbeat_timeout,
-                                     ack_timeout=args.ack_timeout,
-                                     record_tlog=args.record_mavlink)
-    except ValueError as exc:
-        print(json.dumps({"event": "bad_config", "error": str(exc)}), flush=True)
-        return 2
-
-    def say(**kw):
-        print(json.dumps(kw), flush=True)
-
-    drv = MavlinkRoverDriver(cfg)
-    clock = time.monotonic
-    try:
-        drv.open()
-    except DriverError as exc:
-        say(event="fault", error=str(exc))
-        return 1
-    t_start = clock()
-    period = 1.0 / args.rate
-    ready_at = None
-    state = None
-    code = 0
-    try:
-        next_t = t_start
-        while True:
-            now = clock()
-            if now - t_start > args.max_time:
-                say(event="fault", error="max time exceeded")
-                code = 1
-                break
-            if ready_at is None:
-                drv.arm(now)
-            fb = drv.poll(now)
-            if drv.state != state:
-                state = drv.state
-                say(event="state", state=state, t=now - t_start)
-            if fb.error:
-                say(event="fault", error=fb.error, t=now - t_start)
-                code = 1
-                break
-            if fb.ready and ready_at is None:
-                ready_at = now
-                if args.notify:
-                    drv.notify(args.notify)
-            if ready_at is not None:
-                if now - ready_at >= args.duration:
-                    say(event="done", t=now - t_start, **{k: fb.extra[k] for k in ("rx", "ignored_foreign", "bad_data", "tx_setpoints")})
-                    break
-                drv.send_velocity(args.v, args.w, now)
-            next_t += period
-            time.sleep(max(0.0, next_t - clock()))
-    finally:
-        drv.stop()
-        drv.close()
-    return code
-
-
-if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())

@@ -35,6 +35,7 @@ After a reconnection the driver is idle: `arm` again to drive.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import socket
 import threading
@@ -205,10 +206,8 @@ class OdriveCanDriver(BaseDriver):
         bus, self._bus = self._bus, None
         self.counters["bus_lost"] += 1
         if bus is not None:
-            try:
+            with contextlib.suppress(Exception):   # a dead bus may fail to shut down
                 bus.shutdown()
-            except Exception:  # noqa: BLE001 - a dead bus may fail to shut down
-                pass
         # python-can's CanError text may embed a whole traceback: keep the message
         text = str(exc).split("Traceback (most recent call last)")[0]
         text = (text.strip().splitlines() or [""])[0].strip()
@@ -339,7 +338,7 @@ class OdriveCanDriver(BaseDriver):
             if not (math.isfinite(v) and math.isfinite(w)):
                 self.counters["non_finite_commands"] += 1
             cmds = (0.0, 0.0)
-        for axis, cmd in zip(self._axes, cmds):
+        for axis, cmd in zip(self._axes, cmds, strict=True):
             axis.command = cmd
             if not self._send(cs.set_input_vel(axis.node_id, cmd), now):
                 break
@@ -458,17 +457,13 @@ class OdriveCanDriver(BaseDriver):
         self._closed = True
         bus, self._bus = self._bus, None
         if bus is not None:
-            try:
+            with contextlib.suppress(Exception):   # the bus is dropped either way
                 bus.shutdown()
-            except Exception:  # noqa: BLE001
-                pass
         thread = self._connecting
         if thread is not None:
             thread.join(timeout=self.config.connect_timeout + 0.5)
         with self._lock:
             pending, self._pending = self._pending, None
         if pending is not None and pending[0] is not None:
-            try:
+            with contextlib.suppress(Exception):   # the bus is dropped either way
                 pending[0].shutdown()
-            except Exception:  # noqa: BLE001
-                pass

@@ -53,7 +53,6 @@ def _finite(name: str, value) -> float:
     return f
 
 
-wrap_angle = wrap   # re-exported: the one home is firmware_py.core.angles
 
 
 def arc_step(pose, v: float, w: float, dt: float) -> tuple[float, float, float]:
@@ -107,7 +106,7 @@ class Unicycle:
             raise ValueError(f"pose must be three numbers (x, z, phi), got {pose!r}") from None
         if len(vals) != 3:
             raise ValueError(f"pose must be three numbers (x, z, phi), got {pose!r}")
-        self._pose = tuple(_finite(n, p) for n, p in zip(("x", "z", "phi"), vals))
+        self._pose = tuple(_finite(n, p) for n, p in zip(("x", "z", "phi"), vals, strict=True))
         self.t = _finite("t0", t0)
         self.v = 0.0
         self.w = 0.0
@@ -124,7 +123,7 @@ class Unicycle:
     def pose_wrapped(self) -> tuple[float, float, float]:
         """(x, z, phi) with phi wrapped into (-pi, pi]."""
         x, z, phi = self._pose
-        return x, z, wrap_angle(phi)
+        return x, z, wrap(phi)
 
     # ---------------------------------------------------------------- stepping
     def limit(self, v: float, w: float, dt: float) -> tuple[float, float]:

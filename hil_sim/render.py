@@ -33,7 +33,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from firmware_py.vision.camera_model import CameraConfig, CameraModel, wrap_angle
+from firmware_py.core.angles import wrap_array
+from firmware_py.vision.camera_model import CameraConfig, CameraModel
 from hil_sim.render_config import RenderConfig, SceneConfig
 
 
@@ -141,7 +142,7 @@ class TexturedWorld:
         height = max(min(col_h, sum(t.shape[0] for t in padded)),
                      max(t.shape[0] for t in padded))
         atlas = np.zeros((height + 8, width + 8), np.uint8)
-        for (ox, oy), t in zip(offsets, padded):
+        for (ox, oy), t in zip(offsets, padded, strict=True):
             atlas[oy - _PAD:oy - _PAD + t.shape[0], ox - _PAD:ox - _PAD + t.shape[1]] = t
         self._offsets = np.array(offsets, dtype=np.float64)
         self._atlas = [atlas]
@@ -299,7 +300,7 @@ class Renderer:
         self._heights_ext = np.concatenate([[-1.0], world.heights()]).astype(np.float32)
         # constant per camera: each pixel's place in the azimuth table of `render`
         n = self.config.azimuth_samples
-        f = (wrap_angle(self._theta) + math.pi) * (n / (2 * math.pi))
+        f = (wrap_array(self._theta) + math.pi) * (n / (2 * math.pi))
         self._i0 = np.clip(np.floor(f).astype(np.int64), 0, n - 1)
         a = f - self._i0
         self._a = a.astype(np.float32)
@@ -444,7 +445,7 @@ class RenderedCamera:
             return None
         try:
             pose = self.pose_fn()
-        except Exception as exc:  # noqa: BLE001 - a broken pose feed is a broken camera
+        except Exception as exc:  # a broken pose feed is a broken camera
             raise DriverError(f"rendered camera: pose source failed: "
                               f"{type(exc).__name__}: {exc}") from exc
         if pose is None:

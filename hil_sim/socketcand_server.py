@@ -28,6 +28,7 @@ background, `serve_forever()` in the caller's thread. Network: 127.0.0.1 by defa
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import selectors
 import signal
@@ -150,10 +151,8 @@ class SocketcandServer:
         """Stop serving and close every socket."""
         self._running = False
         if self._wake_w is not None:
-            try:
+            with contextlib.suppress(OSError):
                 self._wake_w.send(b"x")
-            except OSError:
-                pass
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout)
             self._thread = None
@@ -164,14 +163,11 @@ class SocketcandServer:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    def client_count(self, joined_only: bool = True) -> int:
-        return sum(1 for c in list(self._clients.values())
-                   if c.phase == "joined" or not joined_only)
-
     # the loop ------------------------------------------------------------------------
 
     def _serve(self) -> None:
-        assert self._sel is not None
+        if self._sel is None:
+            raise RuntimeError("bind() before serving")
         try:
             while self._running:
                 timeout = 0.5
@@ -183,10 +179,8 @@ class SocketcandServer:
                     if key.data == "listen":
                         self._accept()
                     elif key.data == "wake":
-                        try:
+                        with contextlib.suppress(OSError):
                             self._wake_r.recv(64)
-                        except OSError:
-                            pass
                     else:
                         client = self._clients.get(key.fd)
                         if client is None:
@@ -204,10 +198,8 @@ class SocketcandServer:
             self._drop(c, count=False)
         for s in (self._listener, self._wake_r, self._wake_w):
             if s is not None:
-                try:
+                with contextlib.suppress(OSError):
                     s.close()
-                except OSError:
-                    pass
         if self._sel is not None:
             self._sel.close()
         self._listener = self._wake_r = self._wake_w = None
@@ -232,14 +224,10 @@ class SocketcandServer:
         fd = client.sock.fileno()
         if self._clients.pop(fd, None) is None:
             return
-        try:
+        with contextlib.suppress(KeyError, ValueError, OSError):
             self._sel.unregister(client.sock)
-        except (KeyError, ValueError, OSError):
-            pass
-        try:
+        with contextlib.suppress(OSError):
             client.sock.close()
-        except OSError:
-            pass
         if count:
             self.stats["disconnected"] += 1
 

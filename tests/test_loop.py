@@ -167,7 +167,7 @@ def test_bootstrap_timeout_from_the_controller_is_a_fault():
             out = super().step(t, est)
             if t > 0.5:
                 out.valid = False
-                out.diagnostics = {"invalid_bootstrap_timeout": 1.0}
+                out.bootstrap_timed_out = True
             return out
 
     rig = Rig(TimingOut([(0.0, "bootstrap")]))

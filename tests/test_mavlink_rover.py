@@ -15,17 +15,16 @@ import pytest
 from pydantic import ValidationError
 
 from drivers.base import DriverError
-from drivers.mavlink_rover import (
+from drivers.mavlink_protocol import (
     ROVER_MODES,
     TYPE_MASK_VELOCITY_YAW_RATE,
-    MavlinkRoverDriver,
-    MavlinkTransportConfig,
     body_ned_command,
     ensure_mavlink2,
     ned_to_pose,
     paper_velocity,
     pose_to_ned,
 )
+from drivers.mavlink_rover import MavlinkRoverDriver, MavlinkTransportConfig
 from hil_sim.mavlink_vehicle import MavlinkVehicle, MavlinkVehicleConfig
 from hil_sim.plant import PlantConfig
 
@@ -493,7 +492,7 @@ def test_tlog_is_readable_by_pymavlink_and_mavlogdump(rig_factory, tmp_path):
     assert len(setpoints) == 26  # 25 commands and the zero sent by stop()
     assert (setpoints[0].vx, setpoints[0].yaw_rate) == pytest.approx((0.2, -0.1))
     assert (setpoints[-1].vx, setpoints[-1].yaw_rate) == (0.0, 0.0)
-    assert all(b._timestamp >= a._timestamp for a, b in zip(msgs, msgs[1:]))
+    assert all(b._timestamp >= a._timestamp for a, b in zip(msgs, msgs[1:], strict=False))
     for t in ("HEARTBEAT", "COMMAND_LONG", "COMMAND_ACK", "ATTITUDE", "STATUSTEXT"):
         assert t in types
     tool = shutil.which("mavlogdump.py")

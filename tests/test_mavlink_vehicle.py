@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from drivers.mavlink_rover import ROVER_MODES, TYPE_MASK_VELOCITY_YAW_RATE, ensure_mavlink2
+from drivers.mavlink_protocol import ROVER_MODES, TYPE_MASK_VELOCITY_YAW_RATE, ensure_mavlink2
 from hil_sim.mavlink_vehicle import MavlinkVehicle, MavlinkVehicleConfig, RoverModel
 from hil_sim.plant import PlantConfig, arc_step
 
@@ -32,7 +32,8 @@ def guided_armed(m: RoverModel, t: float = 10.0) -> RoverModel:
     assert m.command_long(mavlink.MAV_CMD_DO_SET_MODE,
                           (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED, 0, 0, 0, 0, 0),
                           t) == ACCEPTED
-    assert m.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1, 0, 0, 0, 0, 0, 0), t) == ACCEPTED
+    arm = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+    assert m.command_long(arm, (1, 0, 0, 0, 0, 0, 0), t) == ACCEPTED
     return m
 
 
@@ -146,7 +147,8 @@ def test_command_results():
     assert m.command_long(arm, (1, 0, 0, 0, 0, 0, 0), 10) == DENIED  # arming forbidden in HOLD
     assert m.command_long(arm, (0.5, 0, 0, 0, 0, 0, 0), 10) == DENIED
     assert not m.armed
-    assert m.command_long(mavlink.MAV_CMD_NAV_TAKEOFF, (0,) * 7, 10) == mavlink.MAV_RESULT_UNSUPPORTED
+    takeoff = mavlink.MAV_CMD_NAV_TAKEOFF
+    assert m.command_long(takeoff, (0,) * 7, 10) == mavlink.MAV_RESULT_UNSUPPORTED
     m2 = model(refuse_arm=True)
     assert m2.command_long(arm, (1, 0, 0, 0, 0, 0, 0), 10) == mavlink.MAV_RESULT_FAILED
     assert not m2.armed
@@ -156,7 +158,8 @@ def test_heartbeat_and_streams_in_ned():
     m = guided_armed(model(initial_pose=(2.0, -3.0, 0.25)))
     base, custom, status = m.heartbeat_fields()
     assert custom == GUIDED and status == mavlink.MAV_STATE_ACTIVE
-    assert base & mavlink.MAV_MODE_FLAG_SAFETY_ARMED and base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert base & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    assert base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     m.set_position_target(BODY, TYPE_MASK_VELOCITY_YAW_RATE, 1.0, 0.0, 0.4, 10.0)
     m.advance(10.5)
     x, z, phi = m.plant.pose

@@ -7,7 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil_sim.plant import PlantConfig, Unicycle, arc_step, wrap_angle
+from firmware_py.core.angles import wrap
+from hil_sim.plant import PlantConfig, Unicycle, arc_step
 
 
 def rk4(pose, v, w, dt, n=2000):
@@ -35,14 +36,16 @@ def test_arc_matches_fine_integration(v, w, dt):
 def test_conventions_forward_axis():
     # phi = 0 faces +z; phi = +90 deg faces -x (forward axis (-sin phi, cos phi))
     assert arc_step((0.0, 0.0, 0.0), 1.0, 0.0, 1.0) == pytest.approx((0.0, 1.0, 0.0))
-    assert arc_step((0.0, 0.0, math.pi / 2), 1.0, 0.0, 1.0) == pytest.approx((-1.0, 0.0, math.pi / 2))
+    assert arc_step((0.0, 0.0, math.pi / 2), 1.0, 0.0, 1.0) == pytest.approx(
+        (-1.0, 0.0, math.pi / 2))
 
 
 def test_straight_line_limit_is_continuous():
     pose = (0.0, 0.0, 0.3)
     straight = arc_step(pose, 0.5, 0.0, 2.0)
     for w in (1e-3, 1e-5, 1e-9, -1e-9):
-        np.testing.assert_allclose(arc_step(pose, 0.5, w, 2.0), straight, atol=2e-3 * abs(w) / 1e-3 + 1e-15)
+        np.testing.assert_allclose(arc_step(pose, 0.5, w, 2.0), straight,
+                                   atol=2e-3 * abs(w) / 1e-3 + 1e-15)
 
 
 @settings(max_examples=60, deadline=None)
@@ -67,10 +70,10 @@ def test_pure_rotation_and_circle():
     assert q.t == pytest.approx(10.0)
 
 
-def test_wrap_angle():
-    assert wrap_angle(3 * math.pi) == pytest.approx(math.pi)
-    assert wrap_angle(-math.pi) == pytest.approx(math.pi)
-    assert wrap_angle(-3.0) == pytest.approx(-3.0)
+def test_wrap():
+    assert wrap(3 * math.pi) == pytest.approx(math.pi)
+    assert wrap(-math.pi) == pytest.approx(math.pi)
+    assert wrap(-3.0) == pytest.approx(-3.0)
     p = Unicycle((0.0, 0.0, 0.0))
     p.step(0.0, 1.0, 4.0)
     assert p.pose[2] == pytest.approx(4.0)          # continuous

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from drivers.camera import CapturedFrame
+from firmware_py.core.angles import wrap_array
 from firmware_py.core.tensor import bearings_of_points
-from firmware_py.vision.camera_model import CameraConfig, CameraModel, wrap_angle
+from firmware_py.vision.camera_model import CameraConfig, CameraModel
 from hil_sim.render import Post, RenderedCamera, Renderer, TexturedWorld, Wall
 from hil_sim.render_config import RenderConfig, SceneConfig
 
@@ -31,7 +32,7 @@ def test_ground_truth_follows_the_bearing_convention():
         on = obj >= 0
         assert on.sum() > 500
         np.testing.assert_allclose(
-            wrap_angle(bearings_of_points(pose, xyz[on, :2]) - cam.bearings(uv[on])), 0.0,
+            wrap_array(bearings_of_points(pose, xyz[on, :2]) - cam.bearings(uv[on])), 0.0,
             atol=1e-9)
         assert np.all(np.isnan(xyz[~on]))
 
@@ -88,7 +89,8 @@ def test_rendering_is_seeded_and_sensor_effects_vary():
 
 
 def test_worlds_are_seeded():
-    w1, w2 = TexturedWorld.from_scene(SceneConfig(seed=5)), TexturedWorld.from_scene(SceneConfig(seed=5))
+    w1 = TexturedWorld.from_scene(SceneConfig(seed=5))
+    w2 = TexturedWorld.from_scene(SceneConfig(seed=5))
     assert w1.posts == w2.posts
     np.testing.assert_array_equal(w1.textures[0], w2.textures[0])
     assert TexturedWorld.from_scene(SceneConfig(seed=6)).posts != w1.posts

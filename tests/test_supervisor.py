@@ -204,7 +204,7 @@ def test_base_error_while_arming_is_left_to_the_arming_sequence():
     assert rig.supervisor.fault is None
     rig = Rig(ScriptedController(FULL), supervisor=SupervisorConfig(arm_timeout=1.0))
     rig.base.error, rig.base.clear_error_on_arm = "axis error 0x1", False
-    res = rig.until(Phase.FAULT, max_cycles=20)   # an error arming cannot clear: timeout
+    rig.until(Phase.FAULT, max_cycles=20)   # an error arming cannot clear: timeout
     assert "arm_timeout" in rig.supervisor.fault and "axis error 0x1" in rig.supervisor.fault
 
 
@@ -233,7 +233,7 @@ def test_limits_hold_on_every_cycle(cmds):
     for _ in range(len(cmds) + 5):
         rig.step()
     sent = rig.base.commands
-    for (t0, v0, w0), (t1, v1, w1) in zip(sent, sent[1:]):
+    for (t0, v0, w0), (t1, v1, w1) in zip(sent, sent[1:], strict=False):
         assert abs(v1) <= 0.4 + 1e-12 and abs(w1) <= 1.0 + 1e-12
         dt = t1 - t0
         assert abs(v1 - v0) <= 0.8 * dt + 1e-9

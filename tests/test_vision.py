@@ -13,10 +13,11 @@ from pydantic import ValidationError
 
 from drivers.base import DriverError
 from drivers.camera import CapturedFrame
+from firmware_py.core.angles import wrap_array
 from firmware_py.core.frames import BearingFrame
 from firmware_py.core.tensor import bearings_of_points
 from firmware_py.core.views import form_triplets
-from firmware_py.vision.camera_model import CameraConfig, CameraModel, wrap_angle
+from firmware_py.vision.camera_model import CameraConfig, CameraModel
 from firmware_py.vision.frontend import Frontend, VisionBearingSource, VisionError
 from firmware_py.vision.frontend_config import FrontendConfig
 from firmware_py.vision.target_view import TargetView, TargetViewError
@@ -48,7 +49,7 @@ def test_omni_pixel_round_trip(cfg):
     cam = CameraModel(cfg)
     theta = np.linspace(-math.pi + 1e-3, math.pi, 37)
     uv = cam.pixel(theta, 120.0)
-    np.testing.assert_allclose(wrap_angle(cam.bearings(uv) - theta), 0.0, atol=1e-12)
+    np.testing.assert_allclose(wrap_array(cam.bearings(uv) - theta), 0.0, atol=1e-12)
     assert np.all(cam.usable(uv))
 
 
@@ -112,7 +113,7 @@ def match_errors(scene, pose, frame: BearingFrame):
     a surface, or the error exceeds 1 deg: a different scene point)."""
     ids = frame.ids
     truth = bearings_of_points(pose, scene["p_t"][ids, :2])
-    err = np.degrees(wrap_angle(frame.bearings - truth))
+    err = np.degrees(wrap_array(frame.bearings - truth))
     wrong = (scene["obj_t"][ids] < 0) | ~(np.abs(err) <= 1.0)
     return err, wrong
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from firmware_py.app.cli import main
+from firmware_py.core.angles import wrap_array
 from firmware_py.core.tensor import (
     bearings_of_points,
     estimate_tensor,
@@ -15,7 +16,7 @@ from firmware_py.core.tensor import (
     transfer_residuals,
 )
 from firmware_py.core.views import form_triplets
-from firmware_py.vision.camera_model import CameraConfig, CameraModel, wrap_angle
+from firmware_py.vision.camera_model import CameraConfig, CameraModel
 from firmware_py.vision.frontend import Frontend
 from firmware_py.vision.target_view import TargetView, TargetViewError
 from hil_sim.render import Renderer, TexturedWorld
@@ -51,8 +52,8 @@ def test_images_to_tensor(taught, c1, capsys):
     assert len(tri) >= 30
     # ground truth of each triplet: the target keypoint's world point
     obj, p = renderer.world_points((0.0, 0.0, 0.0), target.uv[tri.ids])
-    e1 = np.degrees(wrap_angle(tri.theta1 - bearings_of_points(c1, p[:, :2])))
-    e2 = np.degrees(wrap_angle(tri.theta2 - bearings_of_points(c2, p[:, :2])))
+    e1 = np.degrees(wrap_array(tri.theta1 - bearings_of_points(c1, p[:, :2])))
+    e2 = np.degrees(wrap_array(tri.theta2 - bearings_of_points(c2, p[:, :2])))
     good = (obj >= 0) & (np.abs(e1) <= 1.0) & (np.abs(e2) <= 1.0)
     assert good.mean() >= 0.7
     # the true (metric) tensor explains the correct image triplets at the noise level

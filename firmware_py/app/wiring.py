@@ -40,10 +40,9 @@ from drivers.fakes import FakeBase, SensorBearingSource
 from firmware_py.app.config import Tt1dConfig, resolved
 from firmware_py.core.clock import Clock, MonotonicClock, ScaledClock
 from firmware_py.core.control import HomingController
-from firmware_py.core.estimator import OnlineEstimator
+from firmware_py.core.estimator import Estimator, MetricEstimator, OnlineEstimator
 from firmware_py.core.frames import BearingFrame
 from firmware_py.core.schema import ConfigError
-from firmware_py.core.tensor import TensorEstimate, metric_tensor
 from firmware_py.runtime.loop import FirmwareLoop
 from firmware_py.runtime.records import RunRecord
 from firmware_py.runtime.supervisor import Supervisor
@@ -72,7 +71,7 @@ class Transport:
     source: BearingSource
     target: BearingFrame
     rng: np.random.Generator
-    estimator: Callable | None = None
+    estimator: Estimator | None = None
     phi1: float | None = None
     truth: Callable[[], tuple[float, float, float]] | None = None
 
@@ -137,10 +136,7 @@ def _build_sim(cfg: Tt1dConfig, clock: Clock, target: BearingFrame | None) -> Tr
                                  latency=t.frame_latency)
     if target is None:
         target = sensor.measure((0.0, 0.0, 0.0), stamp=0.0, outliers=False)
-    estimator = None
-    if t.tensor == "metric":
-        def estimator(theta1, theta2, theta3):  # noqa: ARG001 - ground truth replaces them
-            return TensorEstimate.from_metric(metric_tensor(c1, plant.pose))
+    estimator = MetricEstimator(c1, lambda: plant.pose) if t.tensor == "metric" else None
     return Transport(driver=base, source=source, target=target,
                      rng=np.random.default_rng(est_ss), estimator=estimator, phi1=c1[2],
                      truth=lambda: plant.pose)

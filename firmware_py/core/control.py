@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -33,8 +33,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from firmware_py.core import tensor_pose
 from firmware_py.core.tensor import TensorError, TensorEstimate, normalize, tensor_rate
 
-__all__ = ["ControllerConfig", "ControlOutput", "HomingController", "LAW_CODES",
-           "decoupling_matrix"]
+__all__ = ["ControlResult", "Controller", "ControllerConfig", "ControlOutput",
+           "HomingController", "LAW_CODES", "decoupling_matrix"]
 
 #: Numeric code of each law, as reported in `ControlOutput.diagnostics["law"]`.
 LAW_CODES = {"none": 0.0, "bootstrap": 1.0, "align": 2.0, "decoupling": 3.0, "bounded": 4.0,
@@ -114,9 +114,42 @@ class ControllerConfig(BaseModel):
     max_angular_velocity: float = Field(1.5, gt=0.0)
 
 
+class ControlResult(Protocol):
+    """What one controller step returns, as the firmware loop and supervisor read it.
+
+    v, w:                body velocity command, m/s and rad/s (the supervisor limits it).
+    phase:               the controller's phase: "bootstrap", "align", "position",
+                         "orientation" or "done".
+    done:                the run is over (the loop stops the base).
+    valid:               False: command zero, the estimate did not allow a command.
+    diagnostics:         numbers for the run record (y1, y2, yd1, yd2, s1, s2, det, ...).
+    bootstrap_timed_out: the bootstrap ended without a usable estimate (with valid=False):
+                         the run cannot go on (the loop faults).
+    """
+
+    v: float
+    w: float
+    phase: str
+    done: bool
+    valid: bool
+    diagnostics: dict[str, float]
+    bootstrap_timed_out: bool
+
+
+class Controller(Protocol):
+    """The homing law as the firmware loop drives it (`HomingController`)."""
+
+    def reset(self) -> None:
+        """Back to the start of a run (a new initial view)."""
+
+    def step(self, t: float, estimate: TensorEstimate | None) -> ControlResult:
+        """One cycle at controller time t (s) with the newest estimate (None: none)."""
+
+
 @dataclass
 class ControlOutput:
-    """One cycle's command. valid=False means "command zero" (v = w = 0)."""
+    """One cycle's command (a `ControlResult`). valid=False means "command zero"
+    (v = w = 0); law: the law that produced it (a `LAW_CODES` key)."""
 
     v: float
     w: float
@@ -125,6 +158,7 @@ class ControlOutput:
     valid: bool
     diagnostics: dict[str, float] = field(default_factory=dict)
     law: str = "none"
+    bootstrap_timed_out: bool = False
 
 
 def decoupling_matrix(T, phi1: float, normaliser: float, m21_sign: str = "derived"
@@ -187,7 +221,8 @@ class HomingController:
         self._done = False
         self._last_t: float | None = None
         self._beta_prev: float | None = None    # target bearing of the last align cycle, rad
-        self._boot_last: tuple | None = None    # (unit tensor (8,), v, w, t) of the last bootstrap cycle
+        # (unit tensor (8,), v, w, t) of the last bootstrap cycle
+        self._boot_last: tuple | None = None
 
     @property
     def phi1(self) -> float | None:
@@ -398,7 +433,9 @@ class HomingController:
                 self.phase, self._t_phase = "align", t
                 return self._align(t, T, nrm)
         if elapsed >= c.bootstrap_max_duration:
-            return self._invalid("bootstrap_timeout", **diag)
+            out = self._invalid("bootstrap_timeout", **diag)
+            out.bootstrap_timed_out = True
+            return out
         diag["conditioning"] = tensor_pose.conditioning(estimate.tensor)
         turn = c.bootstrap_turn_rate if elapsed < c.bootstrap_turn_duration else 0.0
         out = self._out(c.bootstrap_speed, turn, "bootstrap", diag)
@@ -441,7 +478,6 @@ class HomingController:
         if tp > c.tau:
             self.phase, self._t_phase = "orientation", t
             return self._orientation(t, T, nrm)
-        e = T.reshape(8).tolist()
         y1, y2 = self._outputs(T)
         k = 0.5 * (1.0 + math.cos(math.pi * tp / c.tau))
         kd = -0.5 * math.pi / c.tau * math.sin(math.pi * tp / c.tau)
@@ -450,10 +486,8 @@ class HomingController:
         s1, s2 = y1 - yd1, y2 - yd2
         g = c.metric_normaliser
         if c.strategy == "paper":
-            phi1 = self._phi1 or 0.0
-            sgn = 1.0 if c.m21_sign == "derived" else -1.0
-            m11, m12 = -math.cos(phi1) / g, e[3] - e[0]
-            m21, m22 = sgn * math.sin(phi1) / g, e[7] - e[4]
+            m11, m12, m21, m22 = decoupling_matrix(T, self._phi1 or 0.0, g,
+                                                   c.m21_sign).ravel().tolist()
         else:                                   # virtual phi1 = 0 frame: y = (tz2, tx2)/N
             m11, m12, m21, m22 = -1.0 / g, -y2, 0.0, y1
         det = m11 * m22 - m12 * m21

@@ -28,7 +28,9 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import replace
+from typing import Protocol
 
 import numpy as np
 
@@ -45,7 +47,36 @@ from firmware_py.core.tensor import (
     validate_bearings,
 )
 
-__all__ = ["OnlineEstimator", "start_parallax"]
+__all__ = ["Estimator", "MetricEstimator", "OnlineEstimator", "start_parallax"]
+
+
+class Estimator(Protocol):
+    """What the firmware loop calls for every new frame (`OnlineEstimator`)."""
+
+    def __call__(self, theta1: np.ndarray, theta2: np.ndarray,
+                 theta3: np.ndarray) -> TensorEstimate:
+        """The estimate from matched bearings of the initial, current and target views
+        (rad, one per triplet); raises (e.g. `TensorError`) when there is none."""
+
+    def reset(self) -> None:
+        """Forget the last run (a new initial view)."""
+
+
+class MetricEstimator:
+    """An `Estimator` that ignores the bearings and returns the metric tensor (eq. 3) of
+    the initial pose ``c1`` and ``pose()`` (x m, z m, phi rad): ground truth for
+    simulations. Stateless."""
+
+    def __init__(self, c1: tuple[float, float, float],
+                 pose: Callable[[], tuple[float, float, float]]):
+        self.c1 = tuple(float(p) for p in c1)
+        self.pose = pose
+
+    def __call__(self, theta1, theta2, theta3) -> TensorEstimate:
+        return TensorEstimate.from_metric(metric_tensor(self.c1, self.pose()))
+
+    def reset(self) -> None:
+        """Nothing to forget."""
 
 
 def start_parallax(estimate: TensorEstimate) -> float:

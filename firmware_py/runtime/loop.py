@@ -25,14 +25,15 @@ Per cycle (see docs/runtime.md):
 5. `Supervisor.filter` limits the command; it goes to ``driver.send_velocity`` every
    cycle after arming (zeros included: they feed the base's command watchdog);
 6. the cycle is recorded (`firmware_py.runtime.records`).
-Every phase change is also sent to ``driver.notify(text)`` when the driver has it (MAVLink:
-STATUSTEXT for the ground station; a fault with ``severity=3``, MAV_SEVERITY_ERROR).
+Every phase change is also sent to ``driver.notify(text)`` (MAVLink: STATUSTEXT for the
+ground station; a fault with ``severity=NOTIFY_SEVERITY_ERROR``; other drivers ignore it).
 The controller's time ``t`` (s) starts at 0 when bootstrap begins and does not advance
 while the run holds (its references of eq. 17 wait for the robot).
 """
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import logging
 import math
@@ -43,19 +44,18 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from drivers.base import BaseDriver, BaseFeedback, BearingSource
-from firmware_py.core.clock import Clock
+from drivers.base import NOTIFY_SEVERITY_ERROR, BaseDriver, BaseFeedback, BearingSource
+from firmware_py.core.clock import Clock, TimeScale
+from firmware_py.core.control import Controller, ControlResult
+from firmware_py.core.estimator import Estimator
 from firmware_py.core.frames import BadFrameError, BearingFrame
-from firmware_py.core.tensor import TensorError, normalize
+from firmware_py.core.tensor import TensorError, TensorEstimate, normalize
 from firmware_py.core.views import form_triplets
 from firmware_py.runtime.phases import Phase, PhaseError, PhaseMachine, Transition, controller_phase
 from firmware_py.runtime.records import TENSOR_NAMES, RunRecord
 from firmware_py.runtime.supervisor import Command, Supervisor
 
 log = logging.getLogger("tt1d.loop")
-
-#: Severity passed to ``driver.notify`` for a fault (MAV_SEVERITY_ERROR; the syslog scale).
-NOTIFY_SEVERITY_ERROR = 3
 
 
 class LoopConfig(BaseModel):
@@ -66,7 +66,7 @@ class LoopConfig(BaseModel):
     min_triplets:      the initial view needs this many features shared with the target.
     spin_s:            busy-wait at the end of each sleep to cut wake-up jitter, s.
     time_scale:        simulated seconds per wall second (sim transport, or a HIL simulator
-                       peer with ``transport.hil``; 1 = real time).
+                       peer with ``transport.hil``; 1 = real time; `check_time_scale`).
     realtime_priority: SCHED_FIFO priority to request (1-99; None: normal scheduling).
     """
 
@@ -76,7 +76,7 @@ class LoopConfig(BaseModel):
     max_frame_age: float = Field(default=0.5, gt=0.0)
     min_triplets: int = Field(default=8, ge=5)
     spin_s: float = Field(default=0.002, ge=0.0, le=0.01)
-    time_scale: float = Field(default=1.0, gt=0.0, le=1000.0)
+    time_scale: TimeScale = 1.0
     realtime_priority: int | None = Field(default=None, ge=1, le=99)
 
 
@@ -138,8 +138,8 @@ class CycleResult:
     jitter: float
     compute: float
     overrun: bool
-    estimate: object | None = None
-    output: object | None = None
+    estimate: TensorEstimate | None = None
+    output: ControlResult | None = None
     verdict: str = "run"
     cause: str = ""
 
@@ -173,14 +173,14 @@ def _finite_or_nan(x) -> float:
 
 # ----------------------------------------------------------------------------- the loop
 class FirmwareLoop:
-    """One homing run. Inject everything: config, supervisor, controller (anything with
-    ``reset()`` and ``step(t, estimate) -> ControlOutput``), driver, bearing source, the
-    taught target view, clock, estimator ((theta1, theta2, theta3) -> TensorEstimate),
-    an optional `RunRecord` and e-stop inputs (callables returning None or a cause)."""
+    """One homing run. Inject everything: config, supervisor, controller (a
+    `firmware_py.core.control.Controller`), driver, bearing source, the taught target
+    view, clock, estimator (a `firmware_py.core.estimator.Estimator`), an optional
+    `RunRecord` and e-stop inputs (callables returning None or a cause)."""
 
-    def __init__(self, *, config: LoopConfig, supervisor: Supervisor, controller,
+    def __init__(self, *, config: LoopConfig, supervisor: Supervisor, controller: Controller,
                  driver: BaseDriver, source: BearingSource, target: BearingFrame, clock: Clock,
-                 estimator: Callable, record: RunRecord | None = None,
+                 estimator: Estimator, record: RunRecord | None = None,
                  estops: Sequence[Callable[[], str | None]] = ()):
         if not isinstance(target, BearingFrame):
             raise TypeError("target must be a firmware_py.core.frames.BearingFrame")
@@ -207,7 +207,7 @@ class FirmwareLoop:
         self.bad_frames = 0
         self.initial: BearingFrame | None = None
         self.frame: BearingFrame | None = None
-        self.estimate = None
+        self.estimate: TensorEstimate | None = None
         self.feedback: BaseFeedback | None = None
         self.stop_cause: str | None = None
         self.finished = False
@@ -218,7 +218,6 @@ class FirmwareLoop:
         self._new_frame = False
         self._output_valid = True
         self._stopped_base = False
-        self._last_output = None
         self._rec_prev = None  # previous recorded normalised tensor (sign continuity)
 
     # ------------------------------------------------------------------ inputs from outside
@@ -248,7 +247,7 @@ class FirmwareLoop:
         if self.record is not None:
             try:
                 self.record.event(t, kind, message, **fields)
-            except Exception:  # noqa: BLE001 - a full disk must not stop the robot unsafely
+            except Exception:  # a full disk must not stop the robot unsafely
                 log.exception("cannot write the event log")
 
     def _on_transition(self, tr: Transition) -> None:
@@ -259,24 +258,20 @@ class FirmwareLoop:
     def _with_source_reason(self, cause: str) -> str:
         """The hold cause, plus the bearing source's own account when it has one that is
         not "ok" (a camera source: "black image", "unreadable camera", ...)."""
-        status = getattr(self.source, "status", None)
-        reason = getattr(self.source, "reason", None)
-        if isinstance(status, str) and status != "ok" and isinstance(reason, str) and reason:
+        status, reason = self.source.status, self.source.reason
+        if status is not None and status != "ok" and reason:
             return f"{cause} (source {status}: {reason})"
         return cause
 
     def _notify(self, text: str, fault: bool = False) -> None:
-        """Tell the operator through the driver when it can (MAVLink STATUSTEXT to the
-        ground station: `notify(text, severity)`); never raises, never blocks the cycle."""
-        notify = getattr(self.driver, "notify", None)
-        if not callable(notify):
-            return
+        """Tell the operator through the driver (`BaseDriver.notify`: MAVLink STATUSTEXT to
+        the ground station, nothing for other drivers); never raises."""
         try:
             if fault:
-                notify(text, severity=NOTIFY_SEVERITY_ERROR)
+                self.driver.notify(text, severity=NOTIFY_SEVERITY_ERROR)
             else:
-                notify(text)
-        except Exception:  # noqa: BLE001 - a broken notification must not stop the robot
+                self.driver.notify(text)
+        except Exception:  # a broken notification must not stop the robot
             log.exception("driver notify failed")
 
     def _fault(self, now: float, cause: str) -> None:
@@ -460,9 +455,7 @@ class FirmwareLoop:
         self.estimate = None
         try:
             self.controller.reset()
-            reset = getattr(self.estimator, "reset", None)   # a new initial view: new run
-            if callable(reset):
-                reset()
+            self.estimator.reset()   # a new initial view: a new run
         except Exception as exc:  # noqa: BLE001
             self._fault(now, f"controller/estimator reset failed: {type(exc).__name__}: {exc}")
             return
@@ -472,7 +465,7 @@ class FirmwareLoop:
         self.phases.go(Phase.BOOTSTRAP, now, f"base ready; initial view seq {self.frame.seq} "
                        f"with {n} features shared with the target")
 
-    def _control(self, now: float):
+    def _control(self, now: float) -> tuple[ControlResult | None, Command]:
         if self._mission_last is not None:
             self._mission_t += max(0.0, now - self._mission_last)
         self._mission_last = now
@@ -481,20 +474,17 @@ class FirmwareLoop:
             self._fault(now, self.supervisor.fault or "controller exception")
             self._output_valid = False
             return None, self.supervisor.zero(now, self.supervisor.fault or "fault")
-        self._last_output = out
         try:
-            target = controller_phase(getattr(out, "phase", None))
-            if bool(getattr(out, "done", False)):
+            target = controller_phase(out.phase)
+            if out.done:
                 target = Phase.DONE
             if target is not self.phases.phase:
                 self.phases.go(target, now, self._phase_cause(out, target))
         except PhaseError as exc:
             self._fault(now, f"controller: {exc}")
             return out, self.supervisor.zero(now, str(exc))
-        self._output_valid = bool(getattr(out, "valid", False))
-        diag = getattr(out, "diagnostics", None)
-        if not self._output_valid and isinstance(diag, dict) and diag.get(
-                "invalid_bootstrap_timeout"):
+        self._output_valid = bool(out.valid)
+        if not self._output_valid and out.bootstrap_timed_out:
             self._fault(now, "controller: bootstrap ended without a usable estimate "
                              "(bootstrap_max_duration)")
             return out, self.supervisor.zero(now, "bootstrap timeout")
@@ -503,9 +493,8 @@ class FirmwareLoop:
         return out, self.supervisor.filter(now, out)
 
     @staticmethod
-    def _phase_cause(out, target: Phase) -> str:
-        diag = getattr(out, "diagnostics", None) or {}
-        reason = diag.get("reason") if isinstance(diag, dict) else None
+    def _phase_cause(out: ControlResult, target: Phase) -> str:
+        reason = out.diagnostics.get("reason")
         if isinstance(reason, str) and reason:
             return f"controller: {reason}"
         return f"controller entered {target}"
@@ -523,7 +512,7 @@ class FirmwareLoop:
         self._stopped_base = True
         try:
             self.driver.stop()
-        except Exception:  # noqa: BLE001 - stop must never raise; log if it does
+        except Exception:  # stop must never raise; log if it does
             log.exception("driver stop raised")
 
     def _record(self, res: CycleResult) -> None:
@@ -536,36 +525,26 @@ class FirmwareLoop:
                "jitter_ms": 1e3 * res.jitter, "compute_ms": 1e3 * res.compute,
                "overrun": res.overrun}
         if est is not None:
-            try:
-                row.update(inliers=est.n_inliers, residual_deg=math.degrees(est.rms_residual_rad),
-                           degeneracy=_finite_or_nan(est.degeneracy),
-                           trustworthy=bool(est.trustworthy))
-                flat = np.asarray(est.tensor, dtype=float)
-                try:
-                    flat = normalize(flat, self._rec_prev)
-                    self._rec_prev = flat
-                except TensorError:
-                    pass
-                flat = flat.ravel()
-                row.update({n: float(x) for n, x in zip(TENSOR_NAMES, flat)})
-            except Exception:  # noqa: BLE001 - a fake estimate in a test
-                pass
+            row.update(inliers=est.n_inliers, residual_deg=math.degrees(est.rms_residual_rad),
+                       degeneracy=_finite_or_nan(est.degeneracy),
+                       trustworthy=bool(est.trustworthy))
+            flat = np.asarray(est.tensor, dtype=float)
+            with contextlib.suppress(TensorError):   # not normalisable: recorded as it is
+                flat = normalize(flat, self._rec_prev)
+                self._rec_prev = flat
+            row.update({n: float(x) for n, x in zip(TENSOR_NAMES, flat.ravel(), strict=True)})
         if out is not None:
-            diag = getattr(out, "diagnostics", None) or {}
-            if isinstance(diag, dict):
-                for key in ("y1", "y2", "yd1", "yd2", "s1", "s2", "det"):
-                    if key in diag:
-                        row[key] = _finite_or_nan(diag[key])
-                for i, name in enumerate(TENSOR_NAMES):
-                    if name in diag:
-                        row[name] = _finite_or_nan(diag[name])
+            diag = out.diagnostics
+            for key in ("y1", "y2", "yd1", "yd2", "s1", "s2", "det", *TENSOR_NAMES):
+                if key in diag:
+                    row[key] = _finite_or_nan(diag[key])
         if cmd is not None:
             row.update(v_cmd=cmd.v_cmd, w_cmd=cmd.w_cmd, v=cmd.v, w=cmd.w)
         if fb is not None:
             row.update(fb_v=_finite_or_nan(fb.v), fb_w=_finite_or_nan(fb.w))
         try:
             self.record.cycle(row)
-        except Exception:  # noqa: BLE001
+        except Exception:
             log.exception("cannot record the cycle")
 
     # ------------------------------------------------------------------ real time
@@ -611,7 +590,7 @@ class FirmwareLoop:
     def _emergency_zero(self, now: float) -> None:
         try:
             self.driver.send_velocity(0.0, 0.0, now)
-        except Exception:  # noqa: BLE001
+        except Exception:
             log.exception("emergency zero failed")
         self._stop_base()
 
@@ -622,7 +601,7 @@ class FirmwareLoop:
             if self.phases.phase not in (Phase.IDLE,):
                 try:
                     self.driver.send_velocity(0.0, 0.0, now)
-                except Exception:  # noqa: BLE001
+                except Exception:
                     log.exception("final zero failed")
             self._stop_base()
         if result is None:
@@ -656,6 +635,6 @@ class FirmwareLoop:
             }
             try:
                 self.record.close(summary)
-            except Exception:  # noqa: BLE001
+            except Exception:
                 log.exception("cannot close the run record")
         return res

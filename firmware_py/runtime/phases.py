@@ -91,11 +91,8 @@ class PhaseMachine:
         self.phase = Phase.IDLE
         self.resume_phase: Phase | None = None  # the active phase a hold interrupted
         self.history: list[Transition] = []
-        self._listeners = [on_transition] if on_transition else []
+        self._on_transition = on_transition
         self.origin = 0.0  # loop time of the run start, s (for log messages)
-
-    def add_listener(self, fn: Callable[[Transition], None]) -> None:
-        self._listeners.append(fn)
 
     def go(self, target: Phase, t: float, cause: str) -> Transition | None:
         """Move to `target` (no-op when already there); raises PhaseError if not allowed."""
@@ -113,8 +110,8 @@ class PhaseMachine:
         self.history.append(tr)
         log.info("phase %s -> %s at t=%.3f s: %s", tr.source, tr.target, tr.t - self.origin,
                  tr.cause)
-        for fn in self._listeners:
-            fn(tr)
+        if self._on_transition is not None:
+            self._on_transition(tr)
         return tr
 
     @property

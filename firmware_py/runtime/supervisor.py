@@ -54,8 +54,10 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from drivers.base import BaseFeedback
+from firmware_py.core.control import Controller, ControlResult
 from firmware_py.core.kinematics import wheel_speeds
 from firmware_py.core.robot import RobotConfig
+from firmware_py.core.tensor import TensorEstimate
 from firmware_py.runtime.phases import Phase
 
 log = logging.getLogger("tt1d.supervisor")
@@ -111,12 +113,14 @@ class Command:
     zero_cause: str = ""
 
 
-def estimate_usable(estimate, phase: Phase, min_inliers: int) -> tuple[bool, str]:
+def estimate_usable(estimate: TensorEstimate | None, phase: Phase,
+                    min_inliers: int) -> tuple[bool, str]:
     """(usable, reason). In bootstrap an untrustworthy estimate is expected (no baseline
-    yet), so only its presence and inlier count matter there."""
+    yet), so only its presence and inlier count matter there. An estimate without
+    triplets (a metric one) has no inlier count to judge."""
     if estimate is None:
         return False, "no estimate"
-    n = int(getattr(estimate, "n_inliers", 0))
+    n = estimate.n_inliers
     if estimate.inliers.size and n < min_inliers:
         return False, f"{n} inliers < {min_inliers}"
     if not estimate.trustworthy and phase is not Phase.BOOTSTRAP:
@@ -164,7 +168,8 @@ class Supervisor:
         return Verdict("fault", self.fault)
 
     # ------------------------------------------------------------------ assess
-    def assess(self, now: float, phase: Phase, *, frame_age: float | None, estimate=None,
+    def assess(self, now: float, phase: Phase, *, frame_age: float | None,
+               estimate: TensorEstimate | None = None,
                feedback: BaseFeedback | None = None, estop: str | None = None,
                output_valid: bool = True, resume_phase: Phase | None = None) -> Verdict:
         """Decide run / hold / fault for this cycle (see the module table)."""
@@ -179,10 +184,9 @@ class Supervisor:
         if cfg.max_run_time is not None and now - start > cfg.max_run_time:
             return self.trip(f"max run time {cfg.max_run_time:g} s exceeded")
         if phase is Phase.ARMING:
-            if feedback is None or not feedback.ready:
-                if now - start > cfg.arm_timeout:
-                    why = f" (base error: {feedback.error})" if feedback and feedback.error else ""
-                    return self.trip(f"base not ready after arm_timeout {cfg.arm_timeout:g} s{why}")
+            if (feedback is None or not feedback.ready) and now - start > cfg.arm_timeout:
+                why = f" (base error: {feedback.error})" if feedback and feedback.error else ""
+                return self.trip(f"base not ready after arm_timeout {cfg.arm_timeout:g} s{why}")
             return RUN
         if feedback is None:
             return self.trip("no base feedback")
@@ -232,11 +236,12 @@ class Supervisor:
         return RUN
 
     # ------------------------------------------------------------------ controller
-    def step_controller(self, controller, t: float, estimate):
+    def step_controller(self, controller: Controller, t: float,
+                        estimate: TensorEstimate | None) -> ControlResult | None:
         """controller.step(t, estimate), or None after latching a fault if it raised."""
         try:
             return controller.step(t, estimate)
-        except Exception as exc:  # noqa: BLE001 - the point: nothing gets past here
+        except Exception as exc:  # the point: nothing gets past here
             log.exception("controller raised")
             self.trip(f"controller exception: {type(exc).__name__}: {exc}")
             return None
@@ -248,15 +253,16 @@ class Supervisor:
         self._last_t = float(now)
         return Command(0.0, 0.0, v_cmd, w_cmd, limited=bool(v_cmd or w_cmd), zero_cause=cause)
 
-    def filter(self, now: float, output) -> Command:
-        """Limited command for a controller output (anything with v, w, valid)."""
+    def filter(self, now: float, output: ControlResult | None) -> Command:
+        """Limited command for a controller output; zero for None or anything that is
+        not a `ControlResult` with numeric v, w."""
         if output is None:
             return self.zero(now, "no controller output")
         try:
-            v_cmd, w_cmd = float(output.v), float(output.w)
+            v_cmd, w_cmd, valid = float(output.v), float(output.w), bool(output.valid)
         except (TypeError, ValueError, AttributeError):
             return self.zero(now, "controller output is not numeric")
-        if not getattr(output, "valid", False):
+        if not valid:
             return self.zero(now, "controller output invalid",
                              *(x if math.isfinite(x) else 0.0 for x in (v_cmd, w_cmd)))
         if not (math.isfinite(v_cmd) and math.isfinite(w_cmd)):

@@ -32,8 +32,6 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from firmware_py.core.angles import wrap_array
 
-wrap_angle = wrap_array   # re-exported: the one home is firmware_py.core.angles
-
 
 class CameraConfig(BaseModel):
     """Calibration of the central camera (YAML section ``camera``).
@@ -132,8 +130,8 @@ class CameraModel:
         if c.mode == "omni":
             u0, v0 = c.centre
             alpha = np.arctan2(uv[:, 1] - v0, uv[:, 0] - u0)
-            return wrap_angle(self._sign * (alpha - c.forward_angle))
-        return wrap_angle(self._sign * (uv[:, 0] - self._forward_column) * c.fov / c.width)
+            return wrap_array(self._sign * (alpha - c.forward_angle))
+        return wrap_array(self._sign * (uv[:, 0] - self._forward_column) * c.fov / c.width)
 
     @property
     def _forward_column(self) -> float:
@@ -156,7 +154,7 @@ class CameraModel:
         """Panorama: column (px, float) of bearing theta (rad); columns wrap modulo a full
         turn when fov = 2 pi."""
         c = self.config
-        col = self._forward_column + self._sign * wrap_angle(theta) * c.width / c.fov
+        col = self._forward_column + self._sign * wrap_array(theta) * c.width / c.fov
         if math.isclose(c.fov, 2 * math.pi):
             col = np.mod(col, c.width)
         return col

@@ -392,10 +392,8 @@ class Frontend:
                 init_of[ic2] = self._initial_ids[ii]
                 agree = init_of[ic] == it
                 counts["initial_agree"] = int(np.count_nonzero(agree))
-                if c.initial_policy == "agree":
-                    keep = agree
-                else:   # "no_contradiction": drop only matches the initial view contradicts
-                    keep = (init_of[ic] < 0) | agree
+                # "no_contradiction" drops only the matches the initial view contradicts
+                keep = agree if c.initial_policy == "agree" else (init_of[ic] < 0) | agree
                 keep &= np.isin(it, self._initial_ids)
                 ids, cur = it[keep], ic[keep]
             else:
@@ -543,10 +541,21 @@ class VisionBearingSource(BearingSource):
     def __init__(self, grabber: FrameGrabber, frontend: Frontend):
         self.grabber = grabber
         self.frontend = frontend
-        self.status = "waiting"
-        self.reason = "no image yet"
+        self._status = "waiting"
+        self._reason = "no image yet"
         self.last_result: FrontendResult | None = None
         self.status_counts: dict[str, int] = {}
+
+    @property
+    def status(self) -> str:
+        """What the last poll saw: "waiting" (no image yet), "camera_error", a
+        `FrontendResult.status` ("ok", "black_image", ...)."""
+        return self._status
+
+    @property
+    def reason(self) -> str:
+        """Human-readable account of `status` ("" when ok)."""
+        return self._reason
 
     @property
     def target_frame(self) -> BearingFrame:
@@ -564,12 +573,12 @@ class VisionBearingSource(BearingSource):
         """Record what this poll saw; log every change of status (warning for a bad one,
         with the reason, so that a hold caused by the camera says why)."""
         self.status_counts[status] = self.status_counts.get(status, 0) + 1
-        if status != self.status:
+        if status != self._status:
             if status == "ok":
-                log.info("camera: images usable (was %s)", self.status)
+                log.info("camera: images usable (was %s)", self._status)
             else:
                 log.warning("camera: %s: %s", status, reason)
-        self.status, self.reason = status, reason
+        self._status, self._reason = status, reason
 
     def poll(self) -> BearingFrame | None:
         try:

@@ -44,8 +44,9 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_py.core.angles import wrap_array
 from firmware_py.core.frames import BadFrameError, BearingFrame
-from firmware_py.vision.camera_model import CameraConfig, CameraModel, wrap_angle
+from firmware_py.vision.camera_model import CameraConfig, CameraModel
 
 FORMAT_NAME = "tt1d-target-view"
 FORMAT_VERSION = 1
@@ -182,7 +183,7 @@ class TargetView:
 def _config_of(calibration: dict) -> CameraConfig:
     try:
         return CameraConfig(**calibration)
-    except Exception as exc:  # pydantic ValidationError or TypeError
+    except (ValueError, TypeError) as exc:  # pydantic's ValidationError is a ValueError
         raise TargetViewError(f"target view calibration is invalid ({exc})") from None
 
 
@@ -215,7 +216,7 @@ def _validate(v: TargetView) -> None:
     if img.shape != (model.config.height, model.config.width):
         raise TargetViewError(f"target image is {img.shape[1]}x{img.shape[0]} but the "
                               f"calibration is {model.config.width}x{model.config.height}")
-    err = np.abs(wrap_angle(model.bearings(v.uv) - np.asarray(v.bearings, dtype=float)))
+    err = np.abs(wrap_array(model.bearings(v.uv) - np.asarray(v.bearings, dtype=float)))
     if np.any(err > 1e-6):
         raise TargetViewError("stored bearings do not follow from the stored keypoints and "
                               "calibration (file altered or corrupt)")
