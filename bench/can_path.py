@@ -54,6 +54,7 @@ from drivers import cansimple as cs  # noqa: E402
 from drivers.bearing_udp import BearingUdpConfig, BearingUdpSource  # noqa: E402
 from drivers.odrive_can import CanTransportConfig, OdriveCanDriver  # noqa: E402
 from firmware_py.runtime.supervisor import RobotConfig  # noqa: E402
+from hil_sim.events import parse_event  # noqa: E402
 
 GOAL_P99_MS = 5.0
 
@@ -99,9 +100,10 @@ def run(seconds: float, rate: float, landmarks: int) -> dict:
     arrivals: list[float] = []
     try:
         ready_line = node.stdout.readline()
-        if not ready_line.startswith("READY"):
+        ready = parse_event(ready_line)
+        if ready is None or ready["event"] != "ready":
             raise RuntimeError(f"node did not start: {ready_line!r}")
-        port = json.loads(ready_line.split(" ", 1)[1])["port"]
+        port = ready["port"]
         cfg = CanTransportConfig(port=port)
         drv = OdriveCanDriver(cfg, robot)
         drv.open()
@@ -213,9 +215,10 @@ def run_loop(seconds: float, rate: float, landmarks: int) -> dict:
     result = None
     try:
         ready_line = node.stdout.readline()
-        if not ready_line.startswith("READY"):
+        ready = parse_event(ready_line)
+        if ready is None or ready["event"] != "ready":
             raise RuntimeError(f"node did not start: {ready_line!r}")
-        port = json.loads(ready_line.split(" ", 1)[1])["port"]
+        port = ready["port"]
         can_cfg = CanTransportConfig(port=port)
         drv = OdriveCanDriver(can_cfg, cfg.robot)
         drv.open()

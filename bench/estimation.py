@@ -17,16 +17,16 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import argparse  # noqa: E402
-import contextlib  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
+import argparse
+import contextlib
+import json
+import math
+import sys
+import time
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from firmware_py.core.tensor import (  # noqa: E402
+from firmware_py.core.tensor import (
     CALIBRATED_CONSTRAINTS,
     EstimationConfig,
     bearing_vectors,
@@ -35,7 +35,7 @@ from firmware_py.core.tensor import (  # noqa: E402
     metric_tensor,
     transfer_residuals,
 )
-from hil_sim.world import LandmarkWorld, WorldConfig  # noqa: E402
+from hil_sim.world import LandmarkWorld, WorldConfig
 
 GRID_N = (20, 50, 100, 300)
 GRID_OUT = (0.0, 0.3, 0.5)

@@ -21,10 +21,10 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from firmware_py.core.control import ControllerConfig  # noqa: E402
-from hil_sim.offline import PAPER_POSES, SimulationConfig, run, spread_poses  # noqa: E402
+from firmware_py.core.control import ControllerConfig
+from hil_sim.offline import PAPER_POSES, SimulationConfig, run, spread_poses
 
 
 def rad(p):

@@ -22,10 +22,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
+import cv2
+import numpy as np
 
-from firmware_py.core.views import form_triplets  # noqa: E402
+from firmware_py.core.views import form_triplets
 from firmware_py.vision.camera_model import CameraConfig, CameraModel
 from firmware_py.vision.frontend import Frontend
 from firmware_py.vision.frontend_config import FrontendConfig

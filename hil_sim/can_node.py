@@ -12,17 +12,21 @@ directions of `firmware_py.core.robot.RobotConfig`. Garbage frames for our node 
 itself (`hil_sim.socketcand_server`, default when the interface is socketcand and no
 external server is named), connects with python-can like any other client, publishes
 bearing frames of a seeded landmark world over UDP (`drivers.bearing_udp`) at
-``bearing_rate``, prints ``STATUS {ground truth}`` lines at ``--status-rate`` Hz, records the bus with python-can's own writers (``--record-can
+``bearing_rate``, records the bus with python-can's own writers (``--record-can
 FILE.log|.asc|.blf``), writes ground truth (``--truth-log FILE.csv``), the receive times
-of every Set_Input_Vel (``--cmd-log FILE.csv``) and a final JSON summary
-(``--stats FILE``, also printed as ``STATS {...}``). It prints ``READY {...}`` (JSON with
-the bus port) once it is on the bus. SIGTERM/SIGINT: clean exit; SIGUSR1: heartbeats
-off/on (to test the controller's heartbeat timeout).
+of every Set_Input_Vel (``--cmd-log FILE.csv``) and a final JSON summary (``--stats
+FILE``). Its stdout is the event protocol of `hil_sim.events`: ``ready`` (with the bus
+port) once it is on the bus, ``status`` (ground truth) at ``--status-rate`` Hz, ``exit``
+(the final summary). Time runs ``node.time_scale`` times faster than the wall
+(`firmware_py.core.clock.ScaledClock`); ``--duration`` and every period and rate are
+simulated. SIGTERM/SIGINT: clean exit; SIGUSR1: heartbeats off/on (to test the
+controller's heartbeat timeout).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import math
@@ -40,8 +44,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from drivers import cansimple as cs
 from drivers.bearing_udp import BearingUdpSender
 from drivers.odrive_can import CanTransportConfig, make_bus
+from firmware_py.core.clock import MAX_TIME_SCALE, ScaledClock, TimeScale
 from firmware_py.core.kinematics import body_velocity
 from firmware_py.core.robot import RobotConfig
+from hil_sim.cli_args import loopback_address, parse_pose, positive
+from hil_sim.events import emit
 from hil_sim.odrive_axis import AxisConfig, OdriveAxis
 from hil_sim.plant import PlantConfig, Unicycle
 from hil_sim.sensor import BearingSensor, SensorConfig
@@ -59,7 +66,7 @@ class CanNodeConfig(BaseModel):
     truth_period:     s between ground-truth log rows.
     initial:          initial pose (x m, z m, phi rad).
     seed:             seed of the world, the sensor and the encoder noise.
-    time_scale:       simulated seconds per wall second.
+    time_scale:       simulated seconds per wall second (`check_time_scale`).
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -73,7 +80,7 @@ class CanNodeConfig(BaseModel):
     truth_period: float = Field(default=0.02, gt=0.0)
     initial: tuple[float, float, float] = (0.5, -1.4, 0.0)
     seed: int = Field(default=1, ge=0)
-    time_scale: float = Field(default=1.0, gt=0.0, le=100.0)
+    time_scale: TimeScale = 1.0
     axis: AxisConfig = AxisConfig()
 
 
@@ -153,7 +160,8 @@ class BaseNode:
     # time -----------------------------------------------------------------------------
 
     def _step_physics(self, dt: float) -> None:
-        mean = [self.axes[n].step(dt) / dt * d for n, d in zip(self.node_ids, self.directions)]
+        mean = [self.axes[n].step(dt) / dt * d
+                for n, d in zip(self.node_ids, self.directions, strict=True)]
         r = self.robot
         v, w = body_velocity(mean[0], mean[1], r.wheel_radius, r.wheel_separation, r.gear_ratio)
         self.body = (v, w)
@@ -207,33 +215,11 @@ class BaseNode:
 
 
 # ------------------------------------------------------------------------------ process
-
-
-
-
-def _loopback(text: str):
-    from hil_sim.truth_udp import loopback_address
-    return loopback_address(text)
-
-
-def _rate(text: str) -> float:
-    from hil_sim.truth_udp import positive_rate
-    return positive_rate(text)
-
-def _parse_pose(text: str) -> tuple[float, float, float]:
-    try:
-        x, z, phi_deg = (float(p) for p in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"pose must be x,z,phi_deg, got {text!r}") from None
-    if not all(math.isfinite(v) for v in (x, z, phi_deg)):
-        raise argparse.ArgumentTypeError(f"pose must be finite, got {text!r}")
-    return x, z, math.radians(phi_deg)
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m hil_sim.can_node",
                                 description="Simulated ODrive base on a CAN bus.")
-    p.add_argument("--config", type=Path, help="YAML with sections can/robot/node/plant/world/sensor")
+    p.add_argument("--config", type=Path,
+                   help="YAML with sections can/robot/node/plant/world/sensor")
     p.add_argument("--interface", help="python-can interface (default from config: socketcand)")
     p.add_argument("--channel")
     p.add_argument("--host")
@@ -241,26 +227,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--serve", dest="serve", action="store_true", default=None,
                    help="serve the socketcand bus in this process (default for socketcand)")
     p.add_argument("--no-serve", dest="serve", action="store_false")
-    p.add_argument("--initial", type=_parse_pose, help="x,z,phi_deg")
+    p.add_argument("--initial", type=parse_pose, help="x,z,phi_deg")
     p.add_argument("--seed", type=int)
     p.add_argument("--landmarks", type=int)
     p.add_argument("--noise-deg", type=float)
     p.add_argument("--outlier-ratio", type=float)
     p.add_argument("--bearing-udp", help="HOST:PORT to publish bearing frames to")
     p.add_argument("--bearing-rate", type=float, help="Hz")
-    p.add_argument("--truth-udp", metavar="HOST:PORT", type=_loopback,
+    p.add_argument("--truth-udp", metavar="HOST:PORT", type=loopback_address,
                    help="simulator only: stream the true pose (hil_sim.truth_udp) for the "
                         "rendered camera of `tt1d hil --camera rendered`")
-    p.add_argument("--truth-rate", type=_rate, default=100.0,
+    p.add_argument("--truth-rate", type=positive, default=100.0,
                    help="Hz (simulated) of the --truth-udp stream")
-    p.add_argument("--time-scale", type=float)
+    p.add_argument("--time-scale", type=float,
+                   help=f"simulated seconds per wall second, at most {MAX_TIME_SCALE:g} "
+                        "(node.time_scale)")
     p.add_argument("--record-can", type=Path, help=".log/.asc/.blf (python-can writers)")
     p.add_argument("--truth-log", type=Path, help="ground truth CSV")
     p.add_argument("--cmd-log", type=Path, help="CSV of Set_Input_Vel receive times")
     p.add_argument("--stats", type=Path, help="final JSON summary")
-    p.add_argument("--duration", type=float, help="exit after this many wall seconds")
+    p.add_argument("--duration", type=positive, help="exit after this many simulated seconds")
     p.add_argument("--status-rate", type=float, default=0.0,
-                   help="print 'STATUS {ground truth}' lines at this many Hz (wall; 0: off)")
+                   help="print 'status' events (ground truth) at this many Hz (simulated; "
+                        "0: off)")
     p.add_argument("--target-view", type=Path,
                    help="write the target view (measured at the origin, heading 0; no "
                         "outliers) as a firmware_py.app.config target view JSON file")
@@ -277,7 +266,8 @@ def load_config(args: argparse.Namespace) -> NodeFileConfig:
     try:
         cfg = NodeFileConfig.model_validate(raw)
         d = cfg.model_dump()
-        for key, section, field in (("interface", "can", "interface"), ("channel", "can", "channel"),
+        for key, section, field in (("interface", "can", "interface"),
+                                    ("channel", "can", "channel"),
                                     ("host", "can", "host"), ("port", "can", "port"),
                                     ("seed", "node", "seed"), ("landmarks", "world", "landmarks"),
                                     ("noise_deg", "sensor", "noise_deg"),
@@ -314,38 +304,60 @@ class _Recorder:
             self.logger.stop()
 
 
+def _fail(error: str, event: str = "fault") -> None:
+    """Report a reason to stop: one stderr line and one protocol event."""
+    print(f"can_node: {error}", file=sys.stderr)
+    emit(event, error=error)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         cfg = load_config(args)
     except (OSError, ValueError, yaml.YAMLError) as exc:
-        print(f"can_node: bad configuration: {exc}", file=sys.stderr)
+        _fail(f"bad configuration: {exc}", "bad_config")
         return 2
     serving = args.serve if args.serve is not None else cfg.can.interface == "socketcand"
-    server = None
-    can_cfg = cfg.can
-    if serving:
-        from hil_sim.socketcand_server import SocketcandServer
-        port = 0 if args.port == 0 else cfg.can.port
-        server = SocketcandServer(cfg.can.host, port)
+    with contextlib.ExitStack() as stack:
+        server = None
+        can_cfg = cfg.can
+        if serving:
+            from hil_sim.socketcand_server import SocketcandServer
+            port = 0 if args.port == 0 else cfg.can.port
+            server = SocketcandServer(cfg.can.host, port)
+            try:
+                server.start()
+            except OSError as exc:
+                _fail(f"cannot serve socketcand on {cfg.can.host}:{port}: {exc}")
+                return 2
+            stack.callback(server.stop)
+            can_cfg = cfg.can.model_copy(update={"port": server.port})
         try:
-            server.start()
-        except OSError as exc:
-            print(f"can_node: cannot serve socketcand on {cfg.can.host}:{port}: {exc}",
-                  file=sys.stderr)
-            return 2
-        can_cfg = cfg.can.model_copy(update={"port": server.port})
-    try:
-        bus = make_bus(can_cfg)
-    except Exception as exc:  # noqa: BLE001 - any failure to join the bus ends the process
-        print(f"can_node: cannot open the bus: {type(exc).__name__}: {exc}", file=sys.stderr)
-        if server:
-            server.stop()
-        return 1
+            bus = make_bus(can_cfg)
+        except Exception as exc:  # noqa: BLE001 - any failure to join the bus ends the process
+            _fail(f"cannot open the bus: {type(exc).__name__}: {exc}")
+            return 1
+        stack.callback(_shutdown, bus)
+        truth = (csv.writer(stack.enter_context(open(args.truth_log, "w", newline="")))
+                 if args.truth_log else None)
+        cmds = (csv.writer(stack.enter_context(open(args.cmd_log, "w", newline="")))
+                if args.cmd_log else None)
+        return _serve(args, cfg, can_cfg, bus, server, stack, truth=truth, cmds=cmds)
 
+
+def _shutdown(bus: can.BusABC) -> None:
+    with contextlib.suppress(Exception):
+        bus.shutdown()
+
+
+def _serve(args: argparse.Namespace, cfg: NodeFileConfig, can_cfg: CanTransportConfig,
+           bus: can.BusABC, server, stack: contextlib.ExitStack, *, truth, cmds) -> int:
+    """Run the node on ``bus`` until SIGTERM/SIGINT, ``--duration`` (simulated s) or a bus
+    error; the ``exit`` event is printed in every case. ``truth`` / ``cmds``: CSV writers
+    of the ground-truth and command logs (None: off); outputs close with ``stack``.
+    Returns the exit code."""
     ncfg = cfg.node
-    root = np.random.default_rng(ncfg.seed)
-    world_rng, sensor_rng, enc_rng = root.spawn(3)
+    world_rng, sensor_rng, enc_rng = np.random.default_rng(ncfg.seed).spawn(3)
     node = BaseNode(can_cfg, cfg.robot, ncfg, cfg.plant, rng=enc_rng)
     x0, z0, _ = ncfg.initial
     world = LandmarkWorld.random(world_rng, cfg.world, path=[(x0, z0), (0.0, 0.0)])
@@ -353,20 +365,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.target_view is not None:
         from firmware_py.vision.target_view import save_target_view
         save_target_view(args.target_view, sensor.measure((0.0, 0.0, 0.0), outliers=False))
-    sender = (BearingUdpSender(ncfg.bearing_host, ncfg.bearing_port)
-              if ncfg.bearing_port is not None and ncfg.bearing_rate > 0 else None)
+    sender = None
+    if ncfg.bearing_port is not None and ncfg.bearing_rate > 0:
+        sender = BearingUdpSender(ncfg.bearing_host, ncfg.bearing_port)
+        stack.callback(sender.close)
     truth_out = None
     if args.truth_udp:
         from hil_sim.truth_udp import TruthPoseSender
 
         truth_out = TruthPoseSender(*args.truth_udp)
-    truth_period = 1.0 / args.truth_rate if args.truth_rate > 0 else math.inf
-    next_truth_udp = 0.0
+        stack.callback(truth_out.close)
     record = _Recorder(args.record_can)
-    truth_file = open(args.truth_log, "w", newline="") if args.truth_log else None
-    truth = csv.writer(truth_file) if truth_file else None
-    cmd_file = open(args.cmd_log, "w", newline="") if args.cmd_log else None
-    cmds = csv.writer(cmd_file) if cmd_file else None
+    stack.callback(record.stop)
     if truth:
         truth.writerow(list(node.snapshot().keys()))
     if cmds:
@@ -384,20 +394,16 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, _term)
     signal.signal(signal.SIGUSR1, _toggle)
 
-    wall0 = time.monotonic()
-
-    def clock() -> float:
-        return (time.monotonic() - wall0) * ncfg.time_scale
-
+    clock = ScaledClock(ncfg.time_scale)
     bearing_period = 1.0 / ncfg.bearing_rate if ncfg.bearing_rate > 0 else math.inf
-    next_bearing = 0.0
-    next_truth = 0.0
+    truth_period = 1.0 / args.truth_rate
     status_period = 1.0 / args.status_rate if args.status_rate > 0 else math.inf
-    next_status = time.monotonic() if args.status_rate > 0 else math.inf
+    next_bearing = next_truth = next_truth_udp = 0.0
+    next_status = 0.0 if args.status_rate > 0 else math.inf
+    duration = math.inf if args.duration is None else args.duration
     exit_code = 0
-    print("READY " + json.dumps({"port": can_cfg.port, "interface": can_cfg.interface,
-                                 "channel": can_cfg.channel, "landmarks": len(world)}),
-          flush=True)
+    emit("ready", port=can_cfg.port, interface=can_cfg.interface, channel=can_cfg.channel,
+         landmarks=len(world), time_scale=ncfg.time_scale)
 
     def send(frames: list[can.Message]) -> None:
         for m in frames:
@@ -408,13 +414,13 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         while running[0]:
-            if args.duration is not None and time.monotonic() - wall0 > args.duration:
+            now = clock.now()
+            if now > duration:
                 break
-            now = clock()
             wait = min(node._next_enc, node._next_hb, next_bearing) - now
             msg = bus.recv(timeout=max(0.0, min(wait / ncfg.time_scale, 0.01)))
             rx_wall = time.time()
-            now = clock()
+            now = clock.now()
             send(node.advance(now))
             while msg is not None:
                 record(msg)
@@ -432,36 +438,21 @@ def main(argv: list[str] | None = None) -> int:
             if truth_out is not None and now >= next_truth_udp:
                 next_truth_udp = max(next_truth_udp + truth_period, now - truth_period)
                 truth_out.send(now, node.plant.pose)
-            if time.monotonic() >= next_status:
-                next_status = time.monotonic() + status_period
-                print("STATUS " + json.dumps(node.snapshot()), flush=True)
+            if now >= next_status:
+                next_status = now + status_period
+                emit("status", **node.snapshot())
             if truth and now >= next_truth:
                 next_truth = max(next_truth + ncfg.truth_period, now)
                 truth.writerow(list(node.snapshot().values()))
     except (OSError, can.CanError) as exc:
-        print(f"can_node: bus lost: {type(exc).__name__}: {exc}", file=sys.stderr)
+        _fail(f"bus lost: {type(exc).__name__}: {exc}")
         exit_code = 1
     finally:
         stats = {"counters": dict(node.counters), "truth": node.snapshot(),
                  "server": dict(server.stats) if server else None}
-        line = json.dumps(stats)
-        print("STATS " + line, flush=True)
+        emit("exit", **stats)
         if args.stats:
-            args.stats.write_text(line)
-        record.stop()
-        for f in (truth_file, cmd_file):
-            if f:
-                f.close()
-        if sender:
-            sender.close()
-        if truth_out:
-            truth_out.close()
-        try:
-            bus.shutdown()
-        except Exception:  # noqa: BLE001
-            pass
-        if server:
-            server.stop()
+            args.stats.write_text(json.dumps(stats))
     return exit_code
 
 

@@ -21,12 +21,11 @@ Rover semantics copied (ArduPilot Rover GCS_Mavlink.cpp / mode_guided.cpp):
   and can be made to fail for tests (`refuse_arm`, like a failed pre-arm check).
 
 Frames: the plant is in the paper's frame (x, z, phi); the vehicle reports NED with
-north = z, east = x, yaw = -phi (drivers.mavlink_rover.pose_to_ned).
+north = z, east = x, yaw = -phi (drivers.mavlink_protocol.pose_to_ned).
 """
 
 from __future__ import annotations
 
-import json
 import math
 import select
 import signal
@@ -36,16 +35,19 @@ from typing import Callable
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from drivers.mavlink_rover import (
+from drivers.mavlink_protocol import (
     ROVER_MODE_NAMES,
     ROVER_MODES,
-    MavlinkTransportConfig,
-    TlogWriter,
     drain,
     ensure_mavlink2,
     mode_name,
     pose_to_ned,
 )
+from drivers.mavlink_rover import MavlinkTransportConfig
+from drivers.mavlink_tlog import TlogWriter
+from firmware_py.core.clock import MAX_TIME_SCALE, ScaledClock, check_time_scale
+from hil_sim.cli_args import loopback_address, positive
+from hil_sim.events import emit
 from hil_sim.plant import PlantConfig, Unicycle
 
 mavlink = ensure_mavlink2()
@@ -284,8 +286,8 @@ class MavlinkVehicle:
     sensor, bearing_out: a `hil_sim.sensor.BearingSensor` and an object with
                     `send(frame, age)` (`drivers.bearing_udp.BearingUdpSender`): bearing
                     frames of the true pose at `bearing_rate` Hz.
-    time_scale:     clock seconds per wall second (a scaled `clock`); `run` converts its
-                    waits with it.
+    time_scale:     clock seconds per wall second (a scaled `clock`, `check_time_scale`);
+                    `run` converts its waits with it.
     truth_out:      simulator only: an object with `send(t, pose)`
                     (`hil_sim.truth_udp.TruthPoseSender`) getting the true pose at
                     `truth_rate` Hz (the rendered camera of `tt1d hil --camera rendered`).
@@ -298,10 +300,8 @@ class MavlinkVehicle:
                  events: Callable[[dict], None] | None = None,
                  sensor=None, bearing_out=None, bearing_rate: float = 50.0,
                  time_scale: float = 1.0, truth_out=None, truth_rate: float = 100.0):
-        if not (math.isfinite(time_scale) and time_scale > 0.0):
-            raise ValueError(f"time_scale must be finite and > 0, got {time_scale}")
         self.config = config or MavlinkVehicleConfig()
-        self.time_scale = float(time_scale)
+        self.time_scale = check_time_scale(time_scale)
         self.clock = clock
         self.model = RoverModel(self.config, t0=clock())
         self._wall = wall_clock
@@ -467,17 +467,6 @@ class MavlinkVehicle:
 
 
 # --------------------------------------------------------------------- process
-
-
-def _loopback(text: str):
-    from hil_sim.truth_udp import loopback_address
-    return loopback_address(text)
-
-
-def _rate(text: str) -> float:
-    from hil_sim.truth_udp import positive_rate
-    return positive_rate(text)
-
 def simulated_scene(seed: int, noise_deg: float = 0.0, *, world_config=None,
                     sensor_config=None, path=None):
     """(sensor, target view) of the HIL scene: a `LandmarkWorld` drawn from `seed` (at the
@@ -517,8 +506,11 @@ class _LoggingSender:
 
 
 def main(argv=None) -> int:
-    """Run the simulated ArduPilot Rover as a process. Prints JSON lines (events, and
-    status at --status-rate Hz) on stdout; exits after --duration s or on SIGTERM/SIGINT."""
+    """Run the simulated ArduPilot Rover as a process. Prints the event protocol of
+    hil_sim.events on stdout (ready, status at --status-rate Hz, ack, statustext, exit);
+    exits after --duration s or on SIGTERM/SIGINT. Time runs --time-scale times faster
+    than the wall (every duration and rate is simulated); at scale 1 it is the system
+    monotonic clock."""
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m hil_sim.mavlink_vehicle",
@@ -539,7 +531,8 @@ def main(argv=None) -> int:
     ap.add_argument("--pose", type=float, nargs=3, default=(0.0, -2.0, 0.0),
                     metavar=("X", "Z", "PHI_DEG"), help="initial pose, m m deg")
     ap.add_argument("--record-mavlink", default=None, metavar="FILE", help=".tlog to write")
-    ap.add_argument("--status-rate", type=float, default=0.0, help="status lines, Hz")
+    ap.add_argument("--status-rate", type=float, default=0.0,
+                    help="status events, Hz (simulated)")
     ap.add_argument("--setpoint-log", default=None, metavar="FILE",
                     help="at exit, write 'setpoint RX_TIME SEQ SRC' per SET_POSITION_TARGET and "
                          "'bearing TX_TIME SEQ' per bearing frame (monotonic s; bench)")
@@ -547,27 +540,25 @@ def main(argv=None) -> int:
     ap.add_argument("--bearing-rate", type=float, default=50.0)
     ap.add_argument("--bearing-noise-deg", type=float, default=0.0)
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--duration", type=float, default=600.0,
+    ap.add_argument("--duration", type=positive, default=600.0,
                     help="s (simulated) before exiting")
     ap.add_argument("--time-scale", type=float, default=None,
-                    help="simulated seconds per wall second (default 1; or the scenario's)")
+                    help=f"simulated seconds per wall second, at most {MAX_TIME_SCALE:g} "
+                         "(default 1; or the scenario's)")
     ap.add_argument("--scenario", default=None, metavar="FILE",
                     help="hil_sim.scenario YAML: replaces --pose, --seed, --bearing-rate, "
                          "--bearing-noise-deg and --guided-timeout, sets the landmark world, "
                          "the sensor (outliers), the plant limits, the time scale and the "
                          "refusals of its inject section")
-    ap.add_argument("--truth-udp", default=None, metavar="HOST:PORT", type=_loopback,
+    ap.add_argument("--truth-udp", default=None, metavar="HOST:PORT", type=loopback_address,
                     help="simulator only: stream the true pose (hil_sim.truth_udp) for the "
                          "rendered camera of `tt1d hil --camera rendered`")
-    ap.add_argument("--truth-rate", type=_rate, default=100.0,
+    ap.add_argument("--truth-rate", type=positive, default=100.0,
                     help="Hz (simulated) of the --truth-udp stream")
     ap.add_argument("--target-view", default=None, metavar="FILE",
                     help="write the target view of the scene (noise-free, at the origin, "
                          "heading 0) as a tt1d target view JSON file (the teach step)")
     args = ap.parse_args(argv)
-
-    def say(d: dict) -> None:
-        print(json.dumps(d), flush=True)
 
     def mode_arg(text: str) -> int:
         t = str(text).upper()
@@ -597,9 +588,10 @@ def main(argv=None) -> int:
             if scenario.plant is not None:
                 extra["plant"] = scenario.plant
         if args.time_scale is not None:
-            time_scale = args.time_scale
-        if not (math.isfinite(time_scale) and 0.0 < time_scale <= 100.0):
-            raise ValueError(f"--time-scale must be in (0, 100], got {time_scale}")
+            try:
+                time_scale = check_time_scale(args.time_scale)
+            except ValueError as exc:
+                raise ValueError(f"--time-scale: {exc} (got {args.time_scale:g})") from None
         forbid = ([mode_arg(m) for m in args.forbid_arm_in] if args.forbid_arm_in is not None
                   else [ROVER_MODES["INITIALISING"]])
         cfg = MavlinkVehicleConfig(
@@ -610,16 +602,13 @@ def main(argv=None) -> int:
             heartbeat_rate=args.heartbeat_rate, attitude_rate=args.attitude_rate,
             position_rate=args.position_rate, initial_pose=pose, **extra)
     except ValueError as exc:  # ScenarioError and pydantic's ValidationError included
-        say({"event": "bad_config", "error": str(exc)})
+        emit("bad_config", error=str(exc))
         return 2
 
-    wall0 = time.monotonic()
-
-    def scaled_clock() -> float:
-        return (time.monotonic() - wall0) * time_scale
-
-    # real time keeps time.monotonic itself (the bench compares stamps across processes)
-    clock = time.monotonic if time_scale == 1.0 else scaled_clock
+    # scale 1 is the system monotonic clock (the bench and the tests compare stamps across
+    # processes); other scales count simulated s from the start
+    t0 = time.monotonic()
+    clock = ScaledClock(time_scale, start=t0 if time_scale == 1.0 else 0.0, origin=t0).now
 
     sensor = sender = None
     bearing_log = [] if args.setpoint_log else None
@@ -644,7 +633,8 @@ def main(argv=None) -> int:
         from hil_sim.truth_udp import TruthPoseSender
 
         truth_out = TruthPoseSender(*args.truth_udp)
-    vehicle = MavlinkVehicle(cfg, clock=clock, tlog_path=args.record_mavlink, events=say,
+    vehicle = MavlinkVehicle(cfg, clock=clock, tlog_path=args.record_mavlink,
+                             events=lambda record: emit(**record),
                              sensor=sensor, bearing_out=sender, bearing_rate=bearing_rate,
                              time_scale=time_scale, truth_out=truth_out,
                              truth_rate=args.truth_rate)
@@ -660,18 +650,19 @@ def main(argv=None) -> int:
     try:
         vehicle.open()
     except Exception as exc:  # noqa: BLE001
-        say({"event": "fault", "error": f"cannot open {cfg.connection}: {exc}"})
+        emit("fault", error=f"cannot open {cfg.connection}: {exc}")
         for out in (truth_out, sender):
             close = getattr(out, "close", None)
             if callable(close):
                 close()
         return 1
-    say({"event": "started", "connection": cfg.connection})
+    emit("ready", connection=cfg.connection, time_scale=time_scale)
     try:
-        vehicle.run(args.duration, status_rate=args.status_rate, status=say,
+        vehicle.run(args.duration, status_rate=args.status_rate,
+                    status=lambda status: emit("status", **status),
                     should_stop=lambda: stop["flag"])
     finally:
-        say({"event": "exit", **vehicle.model.status(), **vehicle.counters})
+        emit("exit", **{**vehicle.model.status(), **vehicle.counters})
         if args.setpoint_log and vehicle.setpoint_log is not None:
             with open(args.setpoint_log, "w") as fh:
                 for t, seq, src in vehicle.setpoint_log:

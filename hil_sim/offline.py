@@ -24,6 +24,7 @@ from typing import Literal, Protocol
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from firmware_py.core.angles import wrap
 from firmware_py.core.estimator import OnlineEstimator
 from firmware_py.core.tensor import (
     EstimationConfig,
@@ -33,7 +34,7 @@ from firmware_py.core.tensor import (
     normalize,
 )
 from firmware_py.core.views import form_triplets
-from hil_sim.plant import PlantConfig, Unicycle, wrap_angle
+from hil_sim.plant import PlantConfig, Unicycle
 from hil_sim.sensor import BearingSensor, SensorConfig
 from hil_sim.world import PAPER_SCENE, LandmarkWorld, WorldConfig
 
@@ -69,10 +70,23 @@ class SimulationConfig(BaseModel):
     success_heading_deg: float = Field(default=1.0, gt=0.0)
 
 
+class StepOutput(Protocol):
+    """What the runner reads of a controller step (`firmware_py.core.control.ControlOutput`):
+    v m/s, w rad/s, done, the active law's name ("none" when it has none; then
+    ``diagnostics["law"]``, a name or a `control.LAW_CODES` value, is read) and the
+    diagnostics recorded in the trace."""
+
+    v: float
+    w: float
+    done: bool
+    law: str
+    diagnostics: dict
+
+
 class Controller(Protocol):
     """What the runner needs (firmware_py.core.control.HomingController)."""
 
-    def step(self, t: float, estimate: TensorEstimate | None): ...
+    def step(self, t: float, estimate: TensorEstimate | None) -> StepOutput: ...
 
 
 @dataclass
@@ -157,12 +171,12 @@ class SimulationResult:
 
     @property
     def heading_error_deg(self) -> float:
-        return math.degrees(abs(wrap_angle(self.final[2])))
+        return math.degrees(abs(wrap(self.final[2])))
 
     def to_dict(self) -> dict:
         """JSON-ready summary: final {x, z, phi_deg}, switch_time, success, chattering..."""
         def pose(p):
-            return {"x": p[0], "z": p[1], "phi_deg": math.degrees(wrap_angle(p[2]))}
+            return {"x": p[0], "z": p[1], "phi_deg": math.degrees(wrap(p[2]))}
         return {
             "initial": pose(self.initial), "final": pose(self.final),
             "position_error_m": self.position_error_m,
@@ -184,21 +198,6 @@ def sign_changes_per_second(u: np.ndarray, duration_s: float, eps: float = 1e-9)
     if duration_s <= 0.0 or s.size < 2:
         return 0.0
     return float(np.count_nonzero(s[1:] != s[:-1])) / duration_s
-
-
-def parse_pose(text: str) -> tuple[float, float, float]:
-    """'x,z,phi_deg' (m, m, degrees) -> (x, z, phi rad); ValueError with a clear message."""
-    parts = [p.strip() for p in str(text).split(",")]
-    if len(parts) != 3:
-        raise ValueError(f"pose must be 'x,z,phi_deg' (three comma-separated numbers), "
-                         f"got {text!r}")
-    try:
-        x, z, phi = (float(p) for p in parts)
-    except ValueError:
-        raise ValueError(f"pose must be 'x,z,phi_deg' with numbers, got {text!r}") from None
-    if not all(math.isfinite(v) for v in (x, z, phi)):
-        raise ValueError(f"pose must be finite, got {text!r}")
-    return x, z, math.radians(phi)
 
 
 def _diag_value(value) -> float:
@@ -239,8 +238,8 @@ def run(initial_pose, controller_config=None, config: SimulationConfig | None = 
             from firmware_py.core.control import ControllerConfig
             controller_config = ControllerConfig()
         controller = make_controller(controller_config, c1)
-    strategy = str(getattr(controller_config, "strategy", "custom"))
-    phi1_mode = str(getattr(controller_config, "phi1_mode", "custom"))
+    strategy, phi1_mode = ((controller_config.strategy, controller_config.phi1_mode)
+                           if controller_config is not None else ("custom", "custom"))
 
     world_ss, sensor_ss, est_ss = np.random.SeedSequence(int(seed)).spawn(3)
     est_rng = np.random.default_rng(est_ss)
@@ -293,7 +292,7 @@ def run(initial_pose, controller_config=None, config: SimulationConfig | None = 
             v = w = 0.0          # the plant never moves on garbage (it would raise)
         if not out.valid:
             invalid += 1
-        diag = getattr(out, "diagnostics", None) or {}
+        diag = out.diagnostics or {}
         if switch_time is None and _is_bounded(out, diag):
             switch_time = t
         vs[k], ws[k] = v, w
@@ -322,7 +321,7 @@ def run(initial_pose, controller_config=None, config: SimulationConfig | None = 
     final = body.pose
     ok = (done and abs(final[0]) <= cfg.success_position_m
           and abs(final[1]) <= cfg.success_position_m
-          and math.degrees(abs(wrap_angle(final[2]))) <= cfg.success_heading_deg)
+          and math.degrees(abs(wrap(final[2]))) <= cfg.success_heading_deg)
     cv = sign_changes_per_second(vs[:n], duration)
     cw = sign_changes_per_second(ws[:n], duration)
     trace = _trace(rec) if record else None
@@ -334,10 +333,10 @@ def run(initial_pose, controller_config=None, config: SimulationConfig | None = 
         rate_hz=cfg.rate_hz, trace=trace)
 
 
-def _is_bounded(out, diag: dict) -> bool:
-    """True when the controller says the bounded law (16) is active: `ControlOutput.law`
-    (or, for other controllers, diagnostics["law"] as a name or as control.LAW_CODES)."""
-    law = getattr(out, "law", None)
+def _is_bounded(out: StepOutput, diag: dict) -> bool:
+    """True when the controller says the bounded law (16) is active: `StepOutput.law`
+    (or, when that is "none", diagnostics["law"] as a name or as control.LAW_CODES)."""
+    law = out.law
     if not isinstance(law, str) or law == "none":
         law = diag.get("law")
     if isinstance(law, str):
@@ -373,6 +372,6 @@ def spread_poses(n: int = 20, d_min: float = 3.0, d_max: float = 25.0
         a = i * golden
         x, z = d * math.sin(a), -d * math.cos(a)
         beta = -math.pi + 2.0 * math.pi * (((7 * i) % n) + 0.5) / n   # target bearing, rad
-        phi = wrap_angle(math.atan2(x, -z) + beta)   # bearing theta = phi - direction to target
+        phi = wrap(math.atan2(x, -z) + beta)   # bearing theta = phi - direction to target
         out.append((round(x, 3), round(z, 3), round(math.degrees(phi), 2)))
     return out

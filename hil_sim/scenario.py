@@ -25,10 +25,12 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from firmware_py.core.angles import wrap
+from firmware_py.core.clock import TimeScale
 from firmware_py.core.schema import ConfigError, read_yaml, validate
 from firmware_py.data import data_file
 from hil_sim.odrive_axis import AxisConfig
-from hil_sim.plant import PlantConfig, wrap_angle
+from hil_sim.plant import PlantConfig
 from hil_sim.render_config import RenderConfig, SceneConfig
 from hil_sim.sensor import SensorConfig
 from hil_sim.world import ROOM_SCENE, WorldConfig
@@ -79,7 +81,8 @@ class Scenario(BaseModel):
     seed:              seeds the world, the sensor, the encoder noise and the estimator.
     world, sensor:     the landmark world and the bearing sensor (hil_sim.world/sensor).
     plant:             limits of the simulated base (None: the simulator's default).
-    time_scale:        simulated seconds per wall second (both processes), 0 < s <= 20.
+    time_scale:        simulated seconds per wall second (both processes;
+                       `firmware_py.core.clock.check_time_scale`).
     bearing_rate:      bearing frames per simulated second, Hz.
     can_interface:     ``socketcand`` (the node serves the bus on 127.0.0.1) or
                        ``socketcan`` (kernel SocketCAN, ``can_channel``, e.g. vcan0).
@@ -96,7 +99,8 @@ class Scenario(BaseModel):
                        is the camera's frame rate on the loop clock).
     mavproxy:          route the MAVLink link through MAVProxy (a real ground-station
                        stack: vehicle -> MAVProxy --master, MAVProxy --out -> controller);
-                       MAVLink only, needs ``mavproxy.py`` on PATH.
+                       MAVLink only, needs MAVProxy installed (``python -m
+                       MAVProxy.mavproxy``).
     controller_config: tt1d YAML of the controller side (None: the bundled
                        config/hil-<transport>.yaml); relative to the scenario file.
     position_tolerance, heading_tolerance: success, m and deg (the issue: 3 cm, 1 deg).
@@ -114,7 +118,7 @@ class Scenario(BaseModel):
     world: WorldConfig = ROOM_SCENE
     sensor: SensorConfig = SensorConfig(noise_deg=0.1, outlier_ratio=0.1)
     plant: PlantConfig | None = None
-    time_scale: float = Field(default=1.0, gt=0.0, le=20.0)
+    time_scale: TimeScale = 1.0
     bearing_rate: float = Field(default=30.0, gt=0.0, le=200.0)
     can_interface: Literal["socketcand", "socketcan"] = "socketcand"
     can_channel: str = Field(default="vcan0", min_length=1, pattern=r"^[A-Za-z0-9_.\-]+$")
@@ -210,7 +214,7 @@ def pose_error(pose) -> tuple[float, float]:
     """(position error m, heading error deg) of a pose (x m, z m, phi rad) w.r.t. the
     target (the origin, heading 0)."""
     x, z, phi = (float(p) for p in pose)
-    return math.hypot(x, z), math.degrees(wrap_angle(phi))
+    return math.hypot(x, z), math.degrees(wrap(phi))
 
 
 def node_config(sc: Scenario, robot: dict, can: dict, bearing_port: int | None) -> dict:

@@ -34,6 +34,7 @@ from collections import Counter
 from collections.abc import Callable
 
 from drivers.bearing_udp import DatagramSender
+from hil_sim.cli_args import LOOPBACK
 
 MAGIC = b"TT1T"
 VERSION = 1
@@ -71,34 +72,6 @@ def decode_pose(data: bytes) -> tuple[int, float, tuple[float, float, float]]:
     if not all(math.isfinite(v) for v in (t, x, z, phi)):
         raise BadTruthPacket("non_finite", f"t={t} pose=({x}, {z}, {phi})")
     return int(seq), float(t), (float(x), float(z), float(phi))
-
-
-LOOPBACK = ("127.0.0.1", "localhost")
-
-
-def loopback_address(text: str) -> tuple[str, int]:
-    """'HOST:PORT' with a loopback host (127.0.0.1 or localhost; empty = 127.0.0.1) and a
-    port 1-65535 -> (host, port). ValueError otherwise (argparse ``type=``: exit 2). The
-    true pose is simulator-only and never leaves this machine."""
-    host, sep, port = str(text).rpartition(":")
-    host = host or "127.0.0.1"
-    if not sep or host not in LOOPBACK:
-        raise ValueError(f"expected 127.0.0.1:PORT (loopback only), got {text!r}")
-    try:
-        p = int(port)
-    except ValueError:
-        raise ValueError(f"port must be an integer, got {port!r}") from None
-    if not 1 <= p <= 65535:
-        raise ValueError(f"port must be 1-65535, got {p}")
-    return host, p
-
-
-def positive_rate(text: str) -> float:
-    """A finite rate > 0 (Hz), for argparse ``type=``."""
-    r = float(text)
-    if not (math.isfinite(r) and r > 0):
-        raise ValueError(f"rate must be finite and > 0 Hz, got {text!r}")
-    return r
 
 
 class TruthPoseSender(DatagramSender):

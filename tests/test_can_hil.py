@@ -30,6 +30,7 @@ from drivers.bearing_udp import BearingUdpConfig, BearingUdpSource
 from drivers.odrive_can import CanTransportConfig, OdriveCanDriver
 from firmware_py.core.robot import RobotConfig
 from firmware_py.data import data_file
+from hil_sim.events import parse_event
 
 pytestmark = pytest.mark.hil
 
@@ -72,6 +73,21 @@ class Proc:
             if line.startswith(prefix):
                 return line[len(prefix):].strip()
 
+    def event(self, name: str, timeout: float = 20.0) -> dict:
+        """The next `hil_sim.events` line named ``name`` (bounded wait)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                err = self.p.stderr.read() if self.p.poll() is not None else ""
+                raise AssertionError(f"no {name!r} event within {timeout} s; stderr: {err}")
+            try:
+                event = parse_event(self.lines.get(timeout=left))
+            except queue.Empty:
+                continue
+            if event is not None and event["event"] == name:
+                return event
+
     def kill(self):
         if self.p.poll() is None:
             self.p.kill()
@@ -105,7 +121,7 @@ def start_node(tmp_path, transport):
             args += ["--interface", "socketcan", "--channel", "vcan0", "--no-serve"]
         proc = Proc(args + list(extra))
         procs.append(proc)
-        info = json.loads(proc.expect("READY"))
+        info = proc.event("ready")
         can_cfg = CanTransportConfig(interface=transport, channel="vcan0",
                                      port=info["port"] if transport == "socketcand" else 29536,
                                      heartbeat_timeout=heartbeat_timeout)
@@ -117,9 +133,9 @@ def start_node(tmp_path, transport):
 
 
 def stop_node(proc: Proc) -> dict:
-    """SIGTERM the node and return its final STATS."""
+    """SIGTERM the node and return its exit event (counters, truth, server)."""
     proc.p.send_signal(signal.SIGTERM)
-    stats = json.loads(proc.expect("STATS", timeout=10))
+    stats = proc.event("exit", timeout=10)
     assert proc.p.wait(10) == 0
     return stats
 

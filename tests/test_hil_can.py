@@ -15,6 +15,7 @@ could starve the node's 0.5 s command watchdog, 100 ms of wall time; docs/hil.md
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -66,10 +67,8 @@ class HilRunner:
 
     def kill(self):
         for pgid in self.groups:
-            try:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(pgid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
 
 
 @pytest.fixture

@@ -12,7 +12,6 @@ Bounded waits, process groups killed in teardown, time scale 3 (see test_hil_can
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import subprocess
@@ -21,6 +20,8 @@ from pathlib import Path
 
 import pytest
 from test_hil_can import POSES, ROOT, SCENARIOS, TIME_SCALE, HilRunner, _zero_after, describe
+
+from hil_sim.events import parse_event
 
 pytestmark = pytest.mark.hil
 
@@ -126,7 +127,7 @@ def test_vehicle_refuses_a_bad_scenario_or_time_scale_with_exit_2(tmp_path):
                             *extra], cwd=ROOT, env=env, capture_output=True, text=True,
                            timeout=30)
         assert p.returncode == 2, (extra, p.stdout, p.stderr)
-        event = json.loads(p.stdout.splitlines()[0])
+        event = parse_event(p.stdout.splitlines()[0])
         assert event["event"] == "bad_config" and event["error"]
 
 

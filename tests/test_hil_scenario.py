@@ -17,6 +17,7 @@ from drivers.fakes import FakeBase
 from firmware_py.app import hil
 from firmware_py.app.config import validate_config
 from firmware_py.core.schema import ConfigError
+from firmware_py.data import data_file
 from firmware_py.runtime.phases import Phase
 from hil_sim.can_node import NodeFileConfig
 from hil_sim.scenario import (
@@ -51,7 +52,7 @@ def test_bundled_scenarios_load_and_room_is_the_embedded_default():
     ("initial: [1, 2]\n", "initial[2]: value is missing"),
     ("initial: [1, .nan, 0]\n", "initial: initial must be finite"),
     ("time_scale: 0\n", "time_scale: input should be greater than 0"),
-    ("time_scale: 50\n", "time_scale: input should be less than or equal to 20"),
+    ("time_scale: 500\n", "time_scale: input should be less than or equal to 100"),
     ("sensor: {outlier_ratio: 1.0}\n", "sensor.outlier_ratio: input should be less than 1"),
     ("transport: serial\n", "transport: input should be 'can' or 'mavlink'"),
     ("transport: mavlink\ninject: {stop_heartbeats_at: 1}\n",
@@ -156,7 +157,7 @@ def test_time_scale_and_a_missing_target_need_the_hil_flag_off_the_simulator():
 def test_controller_config_of_the_wrong_transport_is_a_usage_error(tmp_path):
     with pytest.raises(hil.UsageError, match="transport.kind is 'mavlink'"):
         hil.controller_config_data(Scenario(transport="can"),
-                                   str(hil.CONFIG_DIR / "hil-mavlink.yaml"))
+                                   str(data_file("hil-mavlink.yaml")))
     with pytest.raises(hil.UsageError, match="cannot read"):
         hil.controller_config_data(Scenario(), str(tmp_path / "nope.yaml"))
 
@@ -268,7 +269,7 @@ def test_mavproxy_route_check_needs_a_heartbeat_of_the_vehicle_system():
     import socket
     import threading
 
-    from drivers.mavlink_rover import ensure_mavlink2
+    from drivers.mavlink_protocol import ensure_mavlink2
 
     mavlink = ensure_mavlink2()
     port = hil.free_udp_port()
@@ -329,7 +330,7 @@ def test_kernel_can_check_gives_a_reason_or_none():
 
 # ----------------------------------------------------------------------------- progress
 class _FakeSim:
-    class truth:  # noqa: N801 - mimics SimTruth
+    class truth:
         pose = (0.3, -0.4, math.radians(-10.0))
 
 
@@ -430,12 +431,8 @@ def test_readme_main_command_is_bare_tt1d_hil_on_the_embedded_default(tmp_path):
 
 
 def test_truth_stream_addresses_are_loopback_only_and_rates_positive():
-    from hil_sim.truth_udp import (
-        TruthPoseReceiver,
-        TruthPoseSender,
-        loopback_address,
-        positive_rate,
-    )
+    from hil_sim.cli_args import loopback_address, positive
+    from hil_sim.truth_udp import TruthPoseReceiver, TruthPoseSender
     assert loopback_address("127.0.0.1:5000") == ("127.0.0.1", 5000)
     assert loopback_address(":5001") == ("127.0.0.1", 5001)
     for bad in ["10.0.0.1:5000", "0.0.0.0:5000", "127.0.0.1", "127.0.0.1:x", "127.0.0.1:0",
@@ -444,17 +441,17 @@ def test_truth_stream_addresses_are_loopback_only_and_rates_positive():
             loopback_address(bad)
     for bad in ["nan", "-1", "0", "inf"]:
         with pytest.raises(ValueError):
-            positive_rate(bad)
+            positive(bad)
     with pytest.raises(ValueError, match="loopback"):
         TruthPoseSender("192.168.1.2", 5000)
     with pytest.raises(ValueError, match="loopback"):
-        TruthPoseReceiver("0.0.0.0", 0)
+        TruthPoseReceiver("0.0.0.0", 0)  # noqa: S104 - asserts that it is refused
 
 
 def test_final_pose_reports_are_parsed_defensively():
-    from firmware_py.app.hil import _pose_of
-    assert _pose_of({"x": 0.1, "z": -0.2, "phi": 0.03}) == (0.1, -0.2, 0.03)
-    assert _pose_of({"pose": [0.1, -0.2, 0.03]}) == (0.1, -0.2, 0.03)
+    from firmware_py.app.hil import pose_of
+    assert pose_of({"x": 0.1, "z": -0.2, "phi": 0.03}) == (0.1, -0.2, 0.03)
+    assert pose_of({"pose": [0.1, -0.2, 0.03]}) == (0.1, -0.2, 0.03)
     for bad in [{}, {"x": 1.0}, {"pose": 3}, {"pose": [1, 2]}, {"pose": ["a", 1, 2]},
                 {"x": float("nan"), "z": 0, "phi": 0}, None, "pose"]:
-        assert _pose_of(bad) is None
+        assert pose_of(bad) is None

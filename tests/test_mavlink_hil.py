@@ -1,6 +1,6 @@
 """The MAVLink path across processes on loopback: the simulated ArduPilot Rover
 (`python -m hil_sim.mavlink_vehicle`) and the driver (in this process or as
-`python -m drivers.mavlink_rover`), optionally routed through MAVProxy.
+`tests/mavlink_drive.py`), optionally routed through MAVProxy.
 
 Every wait is bounded; every process is killed in teardown. Times asserted here are
 the behaviour under test (link-loss detection, GUIDED timeout), with generous slack
@@ -9,7 +9,7 @@ for a loaded machine; speed goals live in bench/mavlink_path.py.
 
 from __future__ import annotations
 
-import json
+import contextlib
 import math
 import os
 import queue
@@ -23,12 +23,9 @@ from pathlib import Path
 
 import pytest
 
-from drivers.mavlink_rover import (
-    TYPE_MASK_VELOCITY_YAW_RATE,
-    MavlinkRoverDriver,
-    MavlinkTransportConfig,
-    ensure_mavlink2,
-)
+from drivers.mavlink_protocol import TYPE_MASK_VELOCITY_YAW_RATE, ensure_mavlink2
+from drivers.mavlink_rover import MavlinkRoverDriver, MavlinkTransportConfig
+from hil_sim.events import parse_event
 
 pytestmark = pytest.mark.hil
 mavlink = ensure_mavlink2()
@@ -58,9 +55,8 @@ class Proc:
 
     def _read(self):
         for line in self.p.stdout:
-            try:
-                item = json.loads(line)
-            except ValueError:
+            item = parse_event(line)
+            if item is None:
                 item = {"raw": line.rstrip()}
             self.lines.append(item)
             self.q.put(item)
@@ -100,10 +96,8 @@ class Proc:
     def kill(self):
         if self.p.poll() is None:
             self.p.kill()
-        try:
+        with contextlib.suppress(subprocess.TimeoutExpired):
             self.p.wait(timeout=5)
-        except subprocess.TimeoutExpired:  # pragma: no cover
-            pass
 
 
 @pytest.fixture
@@ -122,13 +116,13 @@ def procs():
 def vehicle(start, conn: str, *extra: str) -> Proc:
     v = start("-m", "hil_sim.mavlink_vehicle", "--connection", conn, "--heartbeat-rate", "4",
               "--status-rate", "20", "--duration", "60", "--pose", *POSE, *extra)
-    v.wait_for(lambda x: x.get("event") == "started", 20)
+    v.wait_for(lambda x: x.get("event") == "ready", 20)
     return v
 
 
 def controller(start, conn: str, *extra: str) -> Proc:
-    return start("-m", "drivers.mavlink_rover", "--connection", conn, "--ack-timeout", "0.5",
-                 "--heartbeat-timeout", "5", *extra)
+    return start(str(ROOT / "tests" / "mavlink_drive.py"), "--connection", conn,
+                 "--ack-timeout", "0.5", "--heartbeat-timeout", "5", *extra)
 
 
 def final_status(v: Proc) -> dict:

@@ -95,7 +95,7 @@ def test_simulate_accepts_the_application_config(capsys):
 
 def test_simulate_missing_config_exits_2(tmp_path, capsys):
     code, _, err = run_cli(capsys, ["simulate", *QUICK, "--config", str(tmp_path / "no.yaml")])
-    assert code == 2 and "cannot read config" in err
+    assert code == 2 and "no.yaml: cannot read the file" in err
 
 
 @pytest.mark.parametrize("argv,needle", [

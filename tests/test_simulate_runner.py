@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from firmware_py.core.tensor import metric_tensor, normalize
-from hil_sim.offline import SimulationConfig, parse_pose, run, sign_changes_per_second, spread_poses
+from hil_sim.cli_args import parse_pose
+from hil_sim.offline import SimulationConfig, run, sign_changes_per_second, spread_poses
 from hil_sim.plant import arc_step
 
 
@@ -21,6 +22,7 @@ class Out:
     done: bool
     valid: bool
     diagnostics: dict = field(default_factory=dict)
+    law: str = "none"
 
 
 class Scripted:

@@ -13,9 +13,10 @@ import json
 import math
 import sys
 
-from firmware_py.app.simulate import UsageError, add_common, load_sections
+from firmware_py.app.simulate import add_common, load_sections
+from firmware_py.app.usage import UsageError
+from firmware_py.core.angles import wrap
 from hil_sim.offline import PAPER_POSES, run
-from hil_sim.plant import wrap_angle
 
 #: Table I of the paper: final (x cm, z cm, phi deg) per initial pose, for phi1 known and
 #: phi1 fixed to 0 in the controller (reference data, printed beside our figures).
@@ -45,11 +46,11 @@ def table(sections: dict, record: bool = False) -> tuple[list[dict], list]:
     for mode in ("known", "zero"):
         ctrl = sections["controller"].model_copy(update={"strategy": "paper", "phi1_mode": mode})
         ctrl = type(ctrl).model_validate(ctrl.model_dump())
-        for pose, paper in zip(PAPER_POSES, TABLE_I[mode]):
+        for pose, paper in zip(PAPER_POSES, TABLE_I[mode], strict=True):
             r = run((pose[0], pose[1], math.radians(pose[2])), ctrl, sim,
                     estimation=sections["estimation"], plant=sections["plant"], record=record)
             x, z, phi = r.final
-            ours = (100.0 * x, 100.0 * z, math.degrees(wrap_angle(phi)))
+            ours = (100.0 * x, 100.0 * z, math.degrees(wrap(phi)))
             rows.append({
                 "initial": {"x": pose[0], "z": pose[1], "phi_deg": pose[2]},
                 "phi1": mode,

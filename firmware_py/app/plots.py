@@ -18,14 +18,14 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-from typing import TYPE_CHECKING  # noqa: E402
+from typing import TYPE_CHECKING
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 if TYPE_CHECKING:  # the offline simulator's result type (hil_sim.offline)
     from hil_sim.offline import SimulationResult
-from firmware_py.core.tensor import IDX  # noqa: E402
+from firmware_py.core.tensor import IDX
 
 FIGURES = ("paths", "states", "outputs", "inputs", "tensor")
 

@@ -20,152 +20,46 @@ import sys
 
 from pydantic import BaseModel, ValidationError
 
+from firmware_py.app.config import validate_config
+from firmware_py.app.usage import UsageError
+from firmware_py.core.control import ControllerConfig
+from firmware_py.core.schema import ConfigError, read_yaml, validate
 from firmware_py.core.tensor import EstimationConfig
-from hil_sim.offline import SimulationConfig, SimulationResult, parse_pose, run
+from hil_sim.cli_args import BadArgument, count, non_negative, parse_pose, positive, ratio, seed
+from hil_sim.offline import SimulationConfig, SimulationResult, run
 from hil_sim.plant import PlantConfig
 
 
-class UsageError(ValueError):
-    """Bad command-line or configuration input (exit code 2)."""
-
-
 def pose_arg(text: str) -> tuple[float, float, float]:
-    try:
-        pose = parse_pose(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+    """`parse_pose` (x m, z m, phi rad) away from the target (the origin)."""
+    pose = parse_pose(text)
     if math.hypot(pose[0], pose[1]) < 1e-6:
-        raise argparse.ArgumentTypeError(f"initial position {text!r} coincides with the target "
-                                         "(the origin)")
+        raise BadArgument(f"initial position {text!r} coincides with the target (the origin)")
     return pose
 
 
-def _number(text: str, lo: float | None, lo_open: bool, hi: float | None = None,
-            hi_open: bool = False) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
-    if lo is not None and (v <= lo if lo_open else v < lo):
-        raise argparse.ArgumentTypeError(f"must be {'>' if lo_open else '>='} {lo:g}, got {text}")
-    if hi is not None and (v >= hi if hi_open else v > hi):
-        raise argparse.ArgumentTypeError(f"must be {'<' if hi_open else '<='} {hi:g}, got {text}")
-    return v
-
-
-def positive(text: str) -> float:
-    return _number(text, 0.0, True)
-
-
-def non_negative(text: str) -> float:
-    return _number(text, 0.0, False)
-
-
-def ratio(text: str) -> float:
-    return _number(text, 0.0, False, 1.0, True)
-
-
-def count(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
-    return v
-
-
-def seed_arg(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return v
-
-
 # ------------------------------------------------------------------ configuration
-def _controller_config_cls():
-    from firmware_py.core.control import ControllerConfig
-    return ControllerConfig
-
-
 def load_sections(path: str | None) -> dict[str, BaseModel]:
     """The controller, estimation, simulation and plant settings for a run.
 
-    The file is the application configuration (`firmware_py.app.config`, validated by its
-    `validate_config`: controller, estimation, and transport.plant when the transport is the
-    simulator), plus an optional top-level `simulation` section (`SimulationConfig`) that
-    only this command reads; it is taken out before the application config is validated
-    unless `Tt1dConfig` has a `simulation` field itself. Without `firmware_py.app.config` the
-    sections controller, estimation, simulation and plant are read directly. Missing
-    sections take their defaults. Raises UsageError listing the problems."""
+    The file is the application configuration (`firmware_py.app.config`, validated whole:
+    controller, estimation, and transport.plant when the transport is the simulator), plus
+    an optional top-level `simulation` section (`SimulationConfig`) that only this command
+    reads; it is taken out before the application config is validated. Missing sections
+    take their defaults. Raises UsageError listing the problems."""
     if path is None:
-        return {"controller": _controller_config_cls()(), "estimation": EstimationConfig(),
+        return {"controller": ControllerConfig(), "estimation": EstimationConfig(),
                 "simulation": SimulationConfig(), "plant": PlantConfig()}
     try:
-        from firmware_py.app import config as app_config
-    except ImportError:
-        app_config = None
-    data = _read_yaml(path, app_config)
-    if app_config is not None and "simulation" in app_config.Tt1dConfig.model_fields:
-        sim_section = None
-    else:
+        data = read_yaml(path)
         sim_section = data.pop("simulation", None)
-    if app_config is not None:
-        try:
-            cfg = app_config.validate_config(data, str(path))
-        except app_config.ConfigError as exc:
-            raise UsageError(str(exc)) from None
-        sections = {"controller": cfg.controller, "estimation": cfg.estimation,
-                    "plant": getattr(cfg.transport, "plant", PlantConfig())}
-        if sim_section is None:
-            sim_section = getattr(cfg, "simulation", None)
-    else:
-        sections = {name: _section(path, name, data.get(name), model) for name, model in
-                    (("controller", _controller_config_cls()), ("estimation", EstimationConfig),
-                     ("plant", PlantConfig))}
-    sections["simulation"] = _section(path, "simulation", sim_section, SimulationConfig)
-    return sections
-
-
-def _section(path, name: str, section, model):
-    if isinstance(section, model):
-        return section
-    if section is None:
-        section = {}
-    if not isinstance(section, dict):
-        raise UsageError(f"{path}: section '{name}' must be a mapping")
-    try:
-        return model.model_validate(section)
-    except ValidationError as exc:
-        raise UsageError(f"{path}: invalid '{name}' section:\n{exc}") from None
-
-
-def _read_yaml(path: str, app_config) -> dict:
-    import yaml
-    try:
-        with open(path, encoding="utf-8") as fh:
-            text = fh.read()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UsageError(f"cannot read config {path}: {exc}") from None
-    if app_config is not None:
-        try:
-            return app_config.parse_yaml(text, str(path))
-        except app_config.ConfigError as exc:
-            raise UsageError(str(exc)) from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise UsageError(f"config {path} is not valid YAML: {exc}") from None
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise UsageError(f"config {path} must be a mapping of sections")
-    return data
+        cfg = validate_config(data, str(path))
+        simulation = validate(SimulationConfig, sim_section or {}, f"{path}: simulation")
+    except ConfigError as exc:
+        raise UsageError(str(exc)) from None
+    plant = cfg.transport.plant if cfg.transport.kind == "sim" else PlantConfig()
+    return {"controller": cfg.controller, "estimation": cfg.estimation, "plant": plant,
+            "simulation": simulation}
 
 
 def _update(model: BaseModel, **changes) -> BaseModel:
@@ -216,7 +110,7 @@ def register(subparsers) -> None:
     p.add_argument("--outlier-ratio", type=ratio, help="wrong-match probability, [0, 1)")
     p.add_argument("--dropout-ratio", type=ratio, help="dropout probability, [0, 1)")
     p.add_argument("--landmarks", type=count, help="number of landmarks")
-    p.add_argument("--seed", type=seed_arg, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
     p.add_argument("--rate", type=positive, help="control and sensing rate, Hz")
     p.add_argument("--duration", type=positive, help="longest simulated time, s")
     add_common(p)

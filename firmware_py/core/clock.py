@@ -14,14 +14,48 @@ Three implementations:
 * `SimClock`: simulated time that only moves when told (``advance``) or when the loop
   sleeps (``sleep_until`` jumps to the deadline at once): tests are exact and fast.
 * `ScaledClock`: real time run ``scale`` times faster (or slower) than the wall, for
-  faster-than-real-time HIL runs: ``now = scale * (monotonic - start)``.
+  faster-than-real-time HIL runs: ``now = start + scale * (monotonic - origin)``.
+
+A time scale (simulated s per wall s) is accepted in one range everywhere (the loop, the
+HIL scenario, both simulator processes): `check_time_scale`, `TimeScale` for pydantic
+fields, limit `MAX_TIME_SCALE`.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from typing import Protocol, runtime_checkable
+from typing import Annotated, Protocol, runtime_checkable
+
+from pydantic import AfterValidator
+
+MAX_TIME_SCALE = 100.0
+"""Largest time scale, simulated s per wall s. At 100 a 30 Hz loop cycle is 0.33 ms of
+wall time and the base's 0.5 s command watchdog 5 ms: about the cost of one cycle in
+Python and the resolution of a sleep, so a larger scale measures scheduling, not the
+robot. Fast in-process clock tests use 50; HIL runs use 1 to 5 (docs/hil.md)."""
+
+
+def check_time_scale(scale) -> float:
+    """``scale`` (simulated s per wall s) as a float; ValueError unless it is a finite
+    number with 0 < scale <= `MAX_TIME_SCALE`."""
+    if isinstance(scale, bool):
+        raise ValueError(f"input should be a number, got {scale!r}")
+    try:
+        s = float(scale)
+    except (TypeError, ValueError):
+        raise ValueError(f"input should be a number, got {scale!r}") from None
+    if not math.isfinite(s):
+        raise ValueError("input should be a finite number")
+    if s <= 0.0:
+        raise ValueError("input should be greater than 0")
+    if s > MAX_TIME_SCALE:
+        raise ValueError(f"input should be less than or equal to {MAX_TIME_SCALE:g}")
+    return s
+
+
+#: A pydantic field type validated by `check_time_scale`.
+TimeScale = Annotated[float, AfterValidator(check_time_scale)]
 
 
 @runtime_checkable
@@ -77,15 +111,18 @@ class SimClock:
 
 
 class ScaledClock:
-    """Real time scaled by ``scale`` (> 0): ``now()`` advances ``scale`` s per wall second,
-    starting at ``start``. Used for faster-than-real-time simulation (scale > 1)."""
+    """Real time scaled by ``scale`` (`check_time_scale`): ``now()`` advances ``scale`` s
+    per wall second and equals ``start`` (s) at the monotonic instant ``origin`` (s;
+    default: construction). ``start == origin`` at scale 1 is ``time.monotonic`` itself."""
 
-    def __init__(self, scale: float = 1.0, start: float = 0.0, spin_s: float = 0.0):
-        if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
-            raise ValueError(f"scale must be a finite number > 0, got {scale!r}")
-        self.scale = float(scale)
+    def __init__(self, scale: float = 1.0, start: float = 0.0, spin_s: float = 0.0,
+                 origin: float | None = None):
+        try:
+            self.scale = check_time_scale(scale)
+        except ValueError as exc:
+            raise ValueError(f"scale: {exc}") from None
         self._real = MonotonicClock(spin_s)
-        self._origin = self._real.now()
+        self._origin = self._real.now() if origin is None else float(origin)
         self._start = float(start)
 
     def now(self) -> float:

@@ -59,16 +59,16 @@ def _json_default(obj):
     return str(obj)
 
 
-def _finite_json(obj):
+def finite_json(obj):
     """NaN and infinities become null (strict JSON)."""
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):
-        return {str(k): _finite_json(v) for k, v in obj.items()}
+        return {str(k): finite_json(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_finite_json(v) for v in obj]
+        return [finite_json(v) for v in obj]
     if hasattr(obj, "item") and not hasattr(obj, "__len__"):
-        return _finite_json(obj.item())
+        return finite_json(obj.item())
     return obj
 
 
@@ -76,7 +76,7 @@ def write_json_atomic(path: Path, data) -> None:
     """Write strict JSON (NaN -> null) to a temporary file, fsync, rename over `path`."""
     tmp = path.with_suffix(path.suffix + ".tmp")
     with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(_finite_json(data), fh, indent=2, default=_json_default)
+        json.dump(finite_json(data), fh, indent=2, default=_json_default)
         fh.write("\n")
         fh.flush()
         os.fsync(fh.fileno())
@@ -93,11 +93,13 @@ class RunRecord:
         self.path.mkdir(parents=True, exist_ok=False)
         with open(self.path / "config.yaml", "w", encoding="utf-8") as fh:
             yaml.safe_dump(config or {}, fh, sort_keys=False)
-        self._tel = open(self.path / "telemetry.csv", "w", encoding="utf-8", newline="")
+        # both files stay open for the life of the record (closed by `close`)
+        self._tel = open(self.path / "telemetry.csv", "w", encoding="utf-8",  # noqa: SIM115
+                         newline="")
         self._csv = csv.writer(self._tel)
         self._csv.writerow(TELEMETRY_COLUMNS)
         self._tel.flush()
-        self._events = open(self.path / "events.jsonl", "a", encoding="utf-8")
+        self._events = open(self.path / "events.jsonl", "a", encoding="utf-8")  # noqa: SIM115
         self._lock = threading.Lock()
         self._last_flush = time.monotonic()
         self.rows = 0
@@ -144,7 +146,7 @@ class RunRecord:
         if self.closed:
             return
         rec = {"t": t, "wall": time.time(), "kind": kind, "message": message, **fields}
-        line = json.dumps(_finite_json(rec), default=_json_default)
+        line = json.dumps(finite_json(rec), default=_json_default)
         with self._lock:
             self._events.write(line + "\n")
             self._events.flush()
@@ -174,7 +176,8 @@ class RunRecord:
                 self._flush_locked(time.monotonic())
 
     def _writer(self) -> None:
-        assert self._queue is not None
+        if self._queue is None:
+            raise RuntimeError("the writer thread runs only for a threaded record")
         while True:
             try:
                 item = self._queue.get(timeout=self.flush_interval / 2)
@@ -226,7 +229,7 @@ def read_telemetry(run_dir) -> dict[str, list]:
                 except StopIteration:
                     break
                 raise ValueError(f"{path}:{lineno}: {len(row)} cells, expected {len(header)}")
-            for h, cell in zip(header, row):
+            for h, cell in zip(header, row, strict=True):
                 if h == "phase":
                     cols[h].append(cell)
                 else:

@@ -1,0 +1,326 @@
+"""One `tt1d hil` run, step by step (docs/hil.md, "A run"):
+
+1. `plan_run`: the scenario, the controller configuration, the ports and the
+   preconditions, all checked before anything starts (`UsageError`: exit 2);
+2. `HilRun.start_simulator`: MAVProxy when routed, the simulator process, its ready
+   event; `HilRun.check_route`: a vehicle heartbeat came through MAVProxy;
+3. `HilRun.start_controller`: the configuration with the real ports, the loop;
+4. `HilRun.run_loop`: the loop and the monitor thread until done, fault or stop;
+5. `HilRun.stop_simulator`: the base comes to rest, the simulator's final report;
+6. `HilRun.summarise`, `artefacts.save_run_record`: verdict, summary, run record.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import signal
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from firmware_py.app.hil.artefacts import save_run_record
+from firmware_py.app.hil.controller_config import (
+    controller_config_data,
+    patch_config,
+    validate_controller_config,
+)
+from firmware_py.app.hil.mavproxy import (
+    mavproxy_args,
+    mavproxy_command,
+    wait_for_vehicle_heartbeat,
+)
+from firmware_py.app.hil.monitor import Monitor
+from firmware_py.app.hil.processes import (
+    READY_TIMEOUT,
+    RouterProcess,
+    SimulatorProcess,
+    free_udp_port,
+)
+from firmware_py.app.hil.rendered_camera import build_rendered_source
+from firmware_py.app.hil.result import final_truth, loop_summary, verdict
+from firmware_py.app.hil.simulator_command import kernel_can_unavailable, simulator_args
+from firmware_py.app.usage import UsageError
+
+log = logging.getLogger("tt1d.hil")
+
+
+class _RunError(Exception):
+    """A run that cannot go on (exit code 1); the message is the summary's ``error``."""
+
+
+def build_scenario(args):
+    """The scenario of the command line: ``--scenario FILE`` (or the defaults) with the
+    flags on top. Raises UsageError."""
+    from hil_sim.scenario import Scenario, ScenarioError, load_scenario
+
+    try:
+        sc = load_scenario(args.scenario) if args.scenario else Scenario()
+        overrides = {
+            "transport": args.transport, "initial": args.initial, "seed": args.seed,
+            "world.landmarks": args.landmarks, "sensor.noise_deg": args.noise_deg,
+            "sensor.outlier_ratio": args.outlier_ratio,
+            "sensor.dropout_ratio": args.dropout_ratio, "time_scale": args.time_scale,
+            "bearing_rate": args.bearing_rate, "can_interface": args.can_interface,
+            "can_channel": args.can_channel, "max_wall_time": args.max_wall_time,
+            "inject.kill_simulator_at": args.kill_simulator_at,
+            "inject.stop_heartbeats_at": args.stop_heartbeats_at,
+            "inject.refuse_mode": True if args.refuse_mode else None,
+            "inject.refuse_arm": True if args.refuse_arm else None,
+            "mavproxy": True if args.mavproxy else None,
+            "camera": args.camera,
+        }
+        if args.initial is not None:
+            overrides["name"] = "custom"
+        return sc.with_overrides(**overrides)
+    except ScenarioError as exc:
+        raise UsageError(str(exc)) from None
+
+
+@dataclass
+class RunPlan:
+    """A run checked before anything starts.
+
+    sc:           the `hil_sim.scenario.Scenario`.
+    data, cfg_source: the controller's configuration mapping and where it came from.
+    cfg:          that configuration patched and validated with a placeholder view.
+    bearing_port, mavlink_port: the controller's UDP ports (mavlink_port: MAVLink only).
+    router_cmd:   how to start MAVProxy (None: not routed).
+    record:       absolute path of the simulator's bus recording (None: none).
+    run_root:     where the run record goes (None: the configuration's).
+    """
+
+    sc: object
+    data: dict
+    cfg_source: str
+    cfg: object
+    bearing_port: int
+    mavlink_port: int | None
+    router_cmd: list[str] | None
+    record: str | None
+    run_root: str | None
+
+
+def plan_run(args) -> RunPlan:
+    """Scenario, controller configuration, ports and preconditions of the command line
+    ``args``; raises UsageError (nothing has been started)."""
+    sc = build_scenario(args)
+    data, cfg_source = controller_config_data(sc, args.config)
+    bearing_port = free_udp_port()
+    mavlink_port = free_udp_port() if sc.transport == "mavlink" else None
+    cfg = validate_controller_config(patch_config(data, sc, bearing_port=bearing_port,
+                                                  mavlink_port=mavlink_port,
+                                                  run_root=args.run_root), cfg_source)
+    if sc.transport == "can" and sc.can_interface == "socketcan":
+        reason = kernel_can_unavailable(sc.can_channel)
+        if reason:
+            raise UsageError(f"can_interface socketcan: {reason}")
+    router_cmd = None
+    if sc.mavproxy:
+        router_cmd = mavproxy_command()
+        if router_cmd is None:
+            raise UsageError("mavproxy: MAVProxy is not installed (python3 -m pip install "
+                             "--no-deps mavproxy; see .ci/run)")
+    record = str(Path(args.record).resolve()) if args.record else None
+    return RunPlan(sc, data, cfg_source, cfg, bearing_port, mavlink_port, router_cmd,
+                   record, args.run_root)
+
+
+class HilRun:
+    """The processes, the loop and the summary of one planned run, in a temporary work
+    directory; `close` releases everything whatever happened."""
+
+    def __init__(self, plan: RunPlan, progress_stream=None):
+        self.plan = plan
+        self.sc = plan.sc
+        self.progress_stream = progress_stream
+        self.workdir = Path(tempfile.mkdtemp(prefix="tt1d-hil-"))
+        self.sim: SimulatorProcess | None = None
+        self.router: RouterProcess | None = None
+        self.vehicle_port: int | None = None
+        self.receiver = None
+        self.rendered = None
+        self.built = None
+        self.monitor: Monitor | None = None
+        self._old_handlers: dict = {}
+        self.summary: dict = {"scenario": self.sc.resolved(), "transport": self.sc.transport,
+                              "time_scale": self.sc.time_scale,
+                              "controller_config": plan.cfg_source}
+        self.wall0 = time.monotonic()
+
+    @property
+    def record_dir(self) -> Path | None:
+        record = self.built.record if self.built is not None else None
+        return record.path if record is not None else None
+
+    def execute(self) -> tuple[int, dict]:
+        """(exit code, summary): 0 when the loop ended done within the tolerances."""
+        try:
+            ready = self.start_simulator()
+            self.check_route()
+            self.start_controller(ready)
+        except _RunError as exc:
+            log.error("%s", exc)
+            self.summary.update(result="error", success=False, error=str(exc))
+            return 1, self.summary
+        result, loop_time = self.run_loop()
+        sim_code, router_code = self.stop_simulator()
+        success = self.summarise(result, loop_time, sim_code, router_code)
+        if self.record_dir is not None:
+            save_run_record(self.record_dir, self.workdir, self.sc, self.summary,
+                            self.rendered)
+        return (0 if success else 1), self.summary
+
+    def start_simulator(self) -> dict:
+        """MAVProxy (when routed), the true-pose receiver (rendered camera) and the
+        simulator process; returns its ready event."""
+        plan, sc = self.plan, self.sc
+        if plan.router_cmd is not None:
+            self.vehicle_port = free_udp_port()
+            state_dir = self.workdir / "mavproxy"
+            state_dir.mkdir()
+            self.router = RouterProcess(mavproxy_args(plan.router_cmd,
+                                                      master_port=self.vehicle_port,
+                                                      out_port=plan.mavlink_port,
+                                                      state_dir=state_dir), self.workdir)
+        truth_port = None
+        if sc.camera == "rendered":
+            from hil_sim.truth_udp import TruthPoseReceiver
+
+            # a truth pose older than 0.5 simulated s: no image (time of this process)
+            self.receiver = TruthPoseReceiver("127.0.0.1", 0, timeout=0.5 / sc.time_scale)
+            truth_port = self.receiver.port
+        self.sim = SimulatorProcess(simulator_args(
+            sc, plan.cfg, self.workdir, bearing_port=plan.bearing_port,
+            mavlink_port=plan.mavlink_port, record=plan.record, vehicle_port=self.vehicle_port,
+            truth_port=truth_port), self.workdir)
+        try:
+            return self.sim.wait_ready(READY_TIMEOUT)
+        except RuntimeError as exc:
+            raise _RunError(str(exc)) from None
+
+    def check_route(self) -> None:
+        """Through MAVProxy: wait until a heartbeat of the vehicle came through it, on the
+        controller's port before the controller binds it."""
+        router, sim, plan = self.router, self.sim, self.plan
+        if router is None:
+            return
+        system_id = plan.cfg.transport.mavlink.target_system
+        if not wait_for_vehicle_heartbeat(plan.mavlink_port, system_id, READY_TIMEOUT,
+                                          alive=lambda: router.alive() and sim.alive()):
+            raise _RunError(f"no vehicle heartbeat through MAVProxy within "
+                            f"{READY_TIMEOUT:g} s (MAVProxy exit code {router.proc.poll()}): "
+                            f"{router.output_tail()}")
+        log.info("hil: MAVProxy (pid %d) routes vehicle -> udp %d -> controller udp %d",
+                 router.pid, self.vehicle_port, plan.mavlink_port)
+
+    def start_controller(self, ready: dict) -> None:
+        """The controller's configuration with the simulator's real ports and the taught
+        view (UsageError when invalid), then the loop (`build_loop`) on its clock."""
+        from firmware_py.app.wiring import build_loop, make_clock
+
+        plan, sc = self.plan, self.sc
+        can_port = ready.get("port") if sc.transport == "can" else None
+        cfg = validate_controller_config(patch_config(
+            plan.data, sc, bearing_port=plan.bearing_port, mavlink_port=plan.mavlink_port,
+            can_port=can_port, view_file=str(self.workdir / "target_view.json"),
+            run_root=plan.run_root), plan.cfg_source)
+        try:
+            clock = make_clock(cfg)
+            if self.receiver is not None:
+                self.rendered = build_rendered_source(cfg, sc, clock, self.receiver)
+                log.info("hil: rendered camera, %d features taught at the target, %g Hz",
+                         len(self.rendered.target_frame), sc.render.frame_rate_hz)
+            rendered = self.rendered
+            self.built = build_loop(cfg, clock=clock, record_name="hil",
+                                    source=rendered.source if rendered else None,
+                                    target=rendered.target_frame if rendered else None)
+        except Exception as exc:  # noqa: BLE001 - e.g. the bearing port was taken meanwhile
+            raise _RunError(f"cannot start the controller: {type(exc).__name__}: {exc}") from None
+        log.info("hil: %s scenario %r, start (%.2f m, %.2f m, %.1f deg), simulator pid %d, "
+                 "time scale %g, record %s", sc.transport, sc.name, *sc.initial, self.sim.pid,
+                 sc.time_scale, self.record_dir or "(not recorded)")
+
+    def run_loop(self):
+        """The loop with the monitor thread until done, fault or stop (SIGINT / SIGTERM
+        ask it to stop); (its result, loop time in simulated s)."""
+        loop = self.built.loop
+
+        def on_stop(signum, _frame):
+            loop.request_stop(signal.Signals(signum).name)
+
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old_handlers[sig] = signal.signal(sig, on_stop)
+        self.monitor = Monitor(loop, self.sim, self.sc, stream=self.progress_stream)
+        self.monitor.start()
+        result = loop.run()
+        self.monitor.stop()
+        return result, self.monitor.loop_time()
+
+    def stop_simulator(self) -> tuple[int | None, int | None]:
+        """Let the base come to rest (``settle_time``, simulated s) after the loop sent
+        zero and stop, close the controller's transport, then end the simulator (its exit
+        event is the final report) and MAVProxy; their exit codes."""
+        if self.sim.alive() and self.sc.settle_time > 0:
+            time.sleep(self.sc.settle_time / self.sc.time_scale)
+        self.built.transport.close()
+        sim_code = self.sim.finish()
+        router_code = self.router.kill() if self.router is not None else None
+        return sim_code, router_code
+
+    def summarise(self, result, loop_time, sim_code, router_code) -> bool:
+        """Fill the summary (``hil.json``) from the loop and the simulator's ground truth;
+        True on success."""
+        sim, record_dir = self.sim, self.record_dir
+        pose, source = final_truth(sim.truth)
+        outcome = verdict(self.sc, result.result, pose)
+        self.summary.update(outcome)
+        self.summary.update(loop_summary(result, self.built.loop, loop_time))
+        self.summary.update({
+            "truth_source": source,
+            "wall_time_s": time.monotonic() - self.wall0,
+            "injected": self.monitor.injected,
+            "simulator": {"pid": sim.pid, "exit_code": sim_code, "killed": sim.killed,
+                          "final": sim.truth.final, "statustext": sim.truth.statustext,
+                          "events": sim.truth.events[-50:]},
+            "run_dir": str(record_dir) if record_dir else None,
+        })
+        if self.router is not None:
+            self.summary["mavproxy"] = {"pid": self.router.pid, "exit_code": router_code,
+                                        "args": self.router.args}
+        if self.rendered is not None:
+            self.summary["camera"] = {
+                "kind": "rendered", "target_features": len(self.rendered.target_frame),
+                "status_counts": dict(self.rendered.source.status_counts),
+                "truth_udp": dict(self.receiver.counters)}
+        return outcome["success"]
+
+    def close(self) -> None:
+        """Stop the monitor, restore the signal handlers, close the transport, kill what
+        still runs and remove the work directory."""
+        if self.monitor is not None:
+            self.monitor.stop()
+        for sig, old in self._old_handlers.items():
+            signal.signal(sig, old)
+        if self.built is not None:
+            self.built.transport.close()
+        if self.sim is not None:
+            self.sim.kill()
+        if self.router is not None:
+            self.router.kill()
+        if self.receiver is not None:
+            self.receiver.close()
+        shutil.rmtree(self.workdir, ignore_errors=True)
+
+
+def run_hil(args, progress_stream=None) -> tuple[int, dict]:
+    """One HIL run of the command line ``args``; returns (exit code, summary). Raises
+    UsageError (exit 2)."""
+    run = HilRun(plan_run(args), progress_stream)
+    try:
+        return run.execute()
+    finally:
+        run.close()

@@ -1,0 +1,109 @@
+"""Command-line argument types shared by the simulator processes (`hil_sim.can_node`,
+`hil_sim.mavlink_vehicle`) and the `tt1d` commands (``simulate``, ``paper-table``,
+``hil``).
+
+Each is an argparse ``type=``: it returns the parsed value or raises `BadArgument`, which
+argparse reports as ``argument --x: <message>`` (exit 2) and which is also a ValueError
+for callers outside argparse.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+#: Hosts of the loopback interface accepted by `loopback_address`.
+LOOPBACK = ("127.0.0.1", "localhost")
+
+
+class BadArgument(argparse.ArgumentTypeError, ValueError):
+    """A command-line value that cannot be used (the message says why)."""
+
+
+def pose_deg(text: str) -> tuple[float, float, float]:
+    """'x,z,phi_deg' (m, m, deg; spaces allowed) -> (x, z, phi_deg)."""
+    parts = [p.strip() for p in str(text).split(",")]
+    if len(parts) != 3:
+        raise BadArgument(f"pose must be 'x,z,phi_deg' (three comma-separated numbers), "
+                          f"got {text!r}")
+    try:
+        x, z, phi = (float(p) for p in parts)
+    except ValueError:
+        raise BadArgument(f"pose must be 'x,z,phi_deg' with numbers, got {text!r}") from None
+    if not all(math.isfinite(v) for v in (x, z, phi)):
+        raise BadArgument(f"pose must be finite, got {text!r}")
+    return x, z, phi
+
+
+def parse_pose(text: str) -> tuple[float, float, float]:
+    """'x,z,phi_deg' (m, m, deg) -> (x m, z m, phi rad)."""
+    x, z, phi = pose_deg(text)
+    return x, z, math.radians(phi)
+
+
+def number(text: str, lo: float | None = None, lo_open: bool = False,
+           hi: float | None = None, hi_open: bool = False) -> float:
+    """A finite number within [lo, hi] (``lo_open`` / ``hi_open``: the bound excluded)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise BadArgument(f"not a number: {text!r}") from None
+    if not math.isfinite(v):
+        raise BadArgument(f"must be finite, got {text!r}")
+    if lo is not None and (v <= lo if lo_open else v < lo):
+        raise BadArgument(f"must be {'>' if lo_open else '>='} {lo:g}, got {text}")
+    if hi is not None and (v >= hi if hi_open else v > hi):
+        raise BadArgument(f"must be {'<' if hi_open else '<='} {hi:g}, got {text}")
+    return v
+
+
+def positive(text: str) -> float:
+    """A finite number > 0 (rates in Hz, durations in s)."""
+    return number(text, 0.0, True)
+
+
+def non_negative(text: str) -> float:
+    """A finite number >= 0."""
+    return number(text, 0.0, False)
+
+
+def ratio(text: str) -> float:
+    """A probability in [0, 1)."""
+    return number(text, 0.0, False, 1.0, True)
+
+
+def integer(text: str, lo: int) -> int:
+    """An integer >= lo."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise BadArgument(f"not an integer: {text!r}") from None
+    if v < lo:
+        raise BadArgument(f"must be >= {lo}, got {text}")
+    return v
+
+
+def count(text: str) -> int:
+    """An integer >= 1."""
+    return integer(text, 1)
+
+
+def seed(text: str) -> int:
+    """A random seed: an integer >= 0."""
+    return integer(text, 0)
+
+
+def loopback_address(text: str) -> tuple[str, int]:
+    """'HOST:PORT' with a loopback host (127.0.0.1 or localhost; empty = 127.0.0.1) and a
+    port 1-65535 -> (host, port)."""
+    host, sep, port = str(text).rpartition(":")
+    host = host or "127.0.0.1"
+    if not sep or host not in LOOPBACK:
+        raise BadArgument(f"expected 127.0.0.1:PORT (loopback only), got {text!r}")
+    try:
+        p = int(port)
+    except ValueError:
+        raise BadArgument(f"port must be an integer, got {port!r}") from None
+    if not 1 <= p <= 65535:
+        raise BadArgument(f"port must be 1-65535, got {p}")
+    return host, p
