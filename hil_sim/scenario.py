@@ -20,6 +20,7 @@ a scenario (``inject.*_at``, ``settle_time``) is simulated time, except
 from __future__ import annotations
 
 import math
+from importlib.resources import as_file
 from pathlib import Path
 from typing import Literal
 
@@ -194,11 +195,20 @@ def validate_scenario(data, source: str = "<scenario>") -> Scenario:
     return validate(Scenario, data, source, ScenarioError)
 
 
+def bundled_scenarios() -> list[str]:
+    """Names of the bundled scenario files (``room``, ``can-kill-simulator``, ...)."""
+    return sorted(f.name[:-5] for f in SCENARIO_DIR.iterdir() if f.name.endswith(".yaml"))
+
+
 def load_scenario(path) -> Scenario:
     """A scenario YAML file -> Scenario (``controller_config`` resolved against the file's
-    directory). Raises ScenarioError (unreadable file, YAML syntax with line and column,
-    duplicate or unknown keys, bad values)."""
+    directory); a bare name that is not a file (``room``) names a bundled scenario. Raises
+    ScenarioError (unreadable file, YAML syntax with line and column, duplicate or unknown
+    keys, bad values)."""
     p = Path(path)
+    if not p.exists() and p.name == str(path) and str(path) in bundled_scenarios():
+        with as_file(SCENARIO_DIR / f"{path}.yaml") as bundled:
+            return load_scenario(bundled)
     try:
         data = read_yaml(p)
     except ConfigError as exc:

@@ -455,3 +455,16 @@ def test_final_pose_reports_are_parsed_defensively():
     for bad in [{}, {"x": 1.0}, {"pose": 3}, {"pose": [1, 2]}, {"pose": ["a", 1, 2]},
                 {"x": float("nan"), "z": 0, "phi": 0}, None, "pose"]:
         assert pose_of(bad) is None
+
+
+def test_a_bare_name_loads_the_bundled_scenario(tmp_path, monkeypatch):
+    from hil_sim.scenario import bundled_scenarios
+
+    names = bundled_scenarios()
+    assert "room" in names and "can-kill-simulator" in names
+    monkeypatch.chdir(tmp_path)            # no file of that name here
+    assert load_scenario("room") == Scenario()
+    assert load_scenario("can-kill-simulator") == load_scenario(
+        SCENARIO_DIR / "can-kill-simulator.yaml")
+    with pytest.raises(ScenarioError, match="cannot read"):
+        load_scenario("no-such-scenario")

@@ -3,7 +3,8 @@
     tt1d hil                                   # the embedded room-scale scene over CAN
     tt1d hil --transport mavlink --time-scale 4
     tt1d hil --initial=0.8,-1.2,20 --noise-deg 0.2 --outlier-ratio 0.2 --seed 3 --json
-    tt1d hil --scenario config/scenarios/can-heartbeats-stop.yaml
+    tt1d hil --scenario can-heartbeats-stop         # a bundled scenario, by name
+    tt1d hil --scenario my-scene.yaml
     tt1d hil --transport mavlink --mavproxy     # routed through MAVProxy
     tt1d hil --camera rendered                  # bearings from rendered images
 
@@ -66,6 +67,7 @@ from firmware_py.app.hil.simulator_command import kernel_can_unavailable, simula
 from firmware_py.app.usage import UsageError
 from firmware_py.core.clock import MAX_TIME_SCALE
 from hil_sim.cli_args import pose_deg
+from hil_sim.scenario import bundled_scenarios
 
 __all__ = [
     "Monitor", "RouterProcess", "SimTruth", "SimulatorProcess", "UsageError",
@@ -106,7 +108,8 @@ def register(subparsers) -> None:
                               description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenario", metavar="FILE",
-                   help="scenario YAML (examples: config/scenarios/ of the source tree)")
+                   help="scenario YAML file, or the name of a bundled scenario ("
+                        f"{', '.join(bundled_scenarios())})")
     p.add_argument("--transport", choices=("can", "mavlink"), default=None)
     p.add_argument("--initial", type=pose_deg, metavar="X,Z,PHI_DEG",
                    help="start pose (m, m, deg); the target is the origin, heading 0")
