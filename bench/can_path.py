@@ -51,9 +51,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from drivers import cansimple as cs  # noqa: E402
-from drivers.bearing_udp import BearingUdpConfig, BearingUdpSource  # noqa: E402
-from drivers.odrive_can import CanTransportConfig, OdriveCanDriver  # noqa: E402
-from firmware_py.runtime.supervisor import RobotConfig  # noqa: E402
+from drivers.bearing_udp import BearingUdpSource  # noqa: E402
+from drivers.config import BearingUdpConfig, CanTransportConfig  # noqa: E402
+from drivers.odrive_can import OdriveCanDriver  # noqa: E402
+from firmware_py.core.robot import RobotConfig  # noqa: E402
 from hil_sim.events import parse_event  # noqa: E402
 
 GOAL_P99_MS = 5.0

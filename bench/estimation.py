@@ -35,7 +35,8 @@ from firmware_py.core.tensor import (
     metric_tensor,
     transfer_residuals,
 )
-from hil_sim.world import LandmarkWorld, WorldConfig
+from hil_sim.config import WorldConfig
+from hil_sim.world import LandmarkWorld
 
 GRID_N = (20, 50, 100, 300)
 GRID_OUT = (0.0, 0.3, 0.5)

@@ -27,9 +27,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np
 
 from firmware_py.core.control import ControllerConfig
+from hil_sim.config import PAPER_SCENE, ROOM_SCENE, SensorConfig
 from hil_sim.offline import PAPER_POSES, SimulationConfig, run
-from hil_sim.sensor import SensorConfig
-from hil_sim.world import PAPER_SCENE, ROOM_SCENE
 
 #: Room-scale initial poses (x m, z m, phi deg): the embedded default's and three others.
 ROOM_POSES = ((-0.55, -1.35, -35.0), (0.8, -1.1, 25.0), (-1.2, -0.6, 80.0), (0.4, -2.1, -15.0))

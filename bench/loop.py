@@ -40,9 +40,10 @@ from firmware_py.core.clock import MonotonicClock  # noqa: E402
 from firmware_py.runtime.loop import LoopConfig  # noqa: E402
 from firmware_py.runtime.records import RunRecord  # noqa: E402
 from firmware_py.runtime.supervisor import SupervisorConfig  # noqa: E402
+from hil_sim.config import PAPER_SCENE, SensorConfig  # noqa: E402
 from hil_sim.plant import Unicycle  # noqa: E402
-from hil_sim.sensor import BearingSensor, SensorConfig  # noqa: E402
-from hil_sim.world import PAPER_SCENE, LandmarkWorld  # noqa: E402
+from hil_sim.sensor import BearingSensor  # noqa: E402
+from hil_sim.world import LandmarkWorld  # noqa: E402
 
 INITIAL = (-8.0, -12.0, math.radians(-33.69))
 

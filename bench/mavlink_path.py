@@ -36,7 +36,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from drivers.mavlink_rover import MavlinkRoverDriver, MavlinkTransportConfig  # noqa: E402
+from drivers.config import MavlinkTransportConfig  # noqa: E402
+from drivers.mavlink_rover import MavlinkRoverDriver  # noqa: E402
 
 GOAL_P99_MS = 5.0
 
@@ -135,7 +136,8 @@ def bench_driver(seconds: float, rate: float) -> dict:
 
 
 def bench_loop(seconds: float, rate: float) -> dict:
-    from drivers.bearing_udp import BearingUdpConfig, BearingUdpSource
+    from drivers.bearing_udp import BearingUdpSource
+    from drivers.config import BearingUdpConfig
     from firmware_py.app.config import Tt1dConfig
     from firmware_py.app.wiring import Transport, build_loop
     from firmware_py.core.clock import MonotonicClock

@@ -27,10 +27,10 @@ import numpy as np
 
 from firmware_py.core.views import form_triplets
 from firmware_py.vision.camera_model import CameraConfig, CameraModel
+from firmware_py.vision.config import FrontendConfig
 from firmware_py.vision.frontend import Frontend
-from firmware_py.vision.frontend_config import FrontendConfig
+from hil_sim.config import RenderConfig, SceneConfig
 from hil_sim.render import Renderer
-from hil_sim.render_config import RenderConfig, SceneConfig
 
 
 def _pct(values, q) -> float:

@@ -30,30 +30,15 @@ from collections import Counter
 from collections.abc import Callable
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from drivers.base import BearingSource
+from drivers.config import BEARING_UDP_PORT, BearingUdpConfig
 from firmware_py.core.frames import BadFrameError, BearingFrame
 
 MAGIC = b"TT1B"
 VERSION = 1
 HEADER = struct.Struct("<4sBBHIdf")
 MAX_FEATURES = (65507 - HEADER.size) // 16  # fits one UDP datagram
-DEFAULT_PORT = 29537
-
-
-class BearingUdpConfig(BaseModel):
-    """Bearing frames received over UDP (YAML section ``bearing_udp``).
-
-    host, port:           address to listen on (127.0.0.1; port 0: ephemeral).
-    max_packets_per_poll: datagrams read per `poll` at most (bounds the cycle time).
-    """
-
-    model_config = ConfigDict(extra="forbid")
-
-    host: str = Field(default="127.0.0.1", min_length=1)
-    port: int = Field(default=DEFAULT_PORT, ge=0, le=65535)
-    max_packets_per_poll: int = Field(default=256, ge=1, le=100_000)
 
 
 def encode_frame(frame: BearingFrame, age: float = 0.0) -> bytes:
@@ -171,9 +156,9 @@ class DatagramSender:
 
 
 class BearingUdpSender(DatagramSender):
-    """Sends bearing frames to a `BearingUdpSource` (default 127.0.0.1:DEFAULT_PORT)."""
+    """Sends bearing frames to a `BearingUdpSource` (default 127.0.0.1:BEARING_UDP_PORT)."""
 
-    def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT):
+    def __init__(self, host: str = "127.0.0.1", port: int = BEARING_UDP_PORT):
         super().__init__(host, port)
 
     def send(self, frame: BearingFrame, age: float = 0.0) -> bool:

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from drivers.base import DriverError
-from drivers.camera_config import CaptureConfig
+from drivers.config import CaptureConfig
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm")
 

@@ -22,13 +22,13 @@ from dataclasses import dataclass
 import can
 import cantools
 
+from drivers.config import MAX_NODE_ID
 from firmware_py.core.frames import BadFrameError
 from firmware_py.data import data_file
 
 #: The bundled DBC file with the CANSimple subset (frame ids = cmd ids).
 DBC_FILE = "odrive-cansimple.dbc"
 
-MAX_NODE_ID = 0x3F
 MAX_CMD_ID = 0x1F
 FLOAT32_MAX = 3.4028234663852886e38
 

@@ -27,16 +27,13 @@ from __future__ import annotations
 
 import contextlib
 import math
-import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
-
 from drivers.base import NOTIFY_SEVERITY_INFO, BaseDriver, BaseFeedback, DriverError
+from drivers.config import MavlinkTransportConfig
 from drivers.mavlink_protocol import (
-    ROVER_MODES,
     STATUSTEXT_LEN,
     TYPE_MASK_VELOCITY_YAW_RATE,
     body_ned_command,
@@ -56,82 +53,6 @@ mavlink = ensure_mavlink2()
 #: COMMAND_ACK results that end an attempt (no retry): the vehicle said no.
 _REFUSALS = (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_FAILED,
              mavlink.MAV_RESULT_UNSUPPORTED)
-
-
-# --------------------------------------------------------------------- configuration
-_CONN_RE = re.compile(r"^(udpin|udpout|udp|tcp|tcpin):([A-Za-z0-9_.\-]+):(\d{1,5})$")
-
-
-class MavlinkTransportConfig(BaseModel):
-    """MAVLink link to an ArduPilot Rover (the `mavlink` transport section).
-
-    connection:         pymavlink connection string: `udpin:HOST:PORT` (listen; default,
-                        where SITL/MAVProxy send), `udpout:HOST:PORT`, `tcp:HOST:PORT`,
-                        `tcpin:HOST:PORT`, or a serial device (`/dev/ttyACM0`, `COM3`).
-    baud:               serial baud rate, bit/s (serial devices only).
-    source_system:      our system id (a companion computer normally shares the vehicle's).
-    source_component:   our component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER).
-    target_system:      the vehicle's system id; messages from other systems are ignored.
-    target_component:   the autopilot's component id (1 = MAV_COMP_ID_AUTOPILOT1).
-    heartbeat_rate:     our HEARTBEAT rate, Hz.
-    heartbeat_timeout:  s to wait for the first vehicle heartbeat after `arm`.
-    link_timeout:       s without a vehicle heartbeat before the link is declared lost.
-    ack_timeout:        s to wait for a COMMAND_ACK before resending the command.
-    command_retries:    resends of an unanswered or temporarily rejected command.
-    guided_mode:        custom mode number of GUIDED (Rover: 15).
-    hold_mode:          custom mode number asked for on stop (Rover HOLD: 4).
-    signing_key:        MAVLink 2 signing secret, 64 hex digits (32 bytes); None: unsigned.
-    signing_link_id:    link id put in our signatures (0..255).
-    record_tlog:        path of a .tlog recording every message sent and received; None: off.
-    """
-
-    model_config = ConfigDict(extra="forbid")
-
-    connection: str = "udpin:127.0.0.1:14550"
-    baud: int = Field(default=115200, ge=1200, le=12_000_000)
-    source_system: int = Field(default=1, ge=1, le=255)
-    source_component: int = Field(default=191, ge=1, le=255)
-    target_system: int = Field(default=1, ge=1, le=255)
-    target_component: int = Field(default=1, ge=1, le=255)
-    heartbeat_rate: float = Field(default=1.0, gt=0.0, le=50.0)
-    heartbeat_timeout: float = Field(default=10.0, gt=0.0, le=600.0)
-    link_timeout: float = Field(default=3.0, gt=0.0, le=60.0)
-    ack_timeout: float = Field(default=1.0, gt=0.0, le=30.0)
-    command_retries: int = Field(default=3, ge=0, le=20)
-    guided_mode: int = Field(default=ROVER_MODES["GUIDED"], ge=0, le=255)
-    hold_mode: int = Field(default=ROVER_MODES["HOLD"], ge=0, le=255)
-    signing_key: str | None = None
-    signing_link_id: int = Field(default=1, ge=0, le=255)
-    record_tlog: str | None = None
-
-    @field_validator("connection")
-    @classmethod
-    def _connection(cls, value: str) -> str:
-        value = value.strip()
-        m = _CONN_RE.match(value)
-        if m:
-            if not 0 < int(m.group(3)) < 65536:
-                raise ValueError(f"port out of range in {value!r}")
-            return value
-        if re.match(r"^(/dev/\S+|COM\d+)$", value):
-            return value
-        raise ValueError(
-            f"connection {value!r} is not udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
-            "tcpin:HOST:PORT or a serial device (/dev/..., COMn)")
-
-    @field_validator("signing_key")
-    @classmethod
-    def _key(cls, value: str | None) -> str | None:
-        if value is None:
-            return None
-        value = value.strip()
-        if not re.fullmatch(r"[0-9a-fA-F]{64}", value):
-            raise ValueError("signing_key must be 64 hex digits (a 32-byte secret)")
-        return value.lower()
-
-    @property
-    def signing_secret(self) -> bytes | None:
-        return bytes.fromhex(self.signing_key) if self.signing_key else None
 
 
 def open_connection(config: MavlinkTransportConfig):

@@ -42,61 +42,14 @@ import threading
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import Protocol
 
 import can
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from drivers import cansimple as cs
 from drivers.base import BaseDriver, BaseFeedback, DriverError
+from drivers.config import CanTransportConfig
 from firmware_py.core.kinematics import body_velocity, wheel_speeds
-
-
-class CanTransportConfig(BaseModel):
-    """The CAN transport to the ODrive base (YAML section ``can``).
-
-    interface:          python-can interface: ``socketcand`` (TCP, the simulator's
-                        endpoint), ``socketcan`` (kernel vcan0/can0), ``virtual``
-                        (in-process, tests) or any other python-can interface name.
-    channel:            CAN channel (``vcan0``, ``can0``; the socketcand bus name).
-    bitrate:            bit/s, passed to interfaces that set it (None: not passed;
-                        SocketCAN's is set with ``ip link``).
-    host, port:         socketcand server (127.0.0.1:29536 for the simulator).
-    tcp_tune:           socketcand: TCP_NODELAY/QUICKACK (low latency).
-    left_node_id,
-    right_node_id:      CANSimple node ids of the two axes (0..63, distinct).
-    input_mode:         ODrive input mode for velocity control.
-    heartbeat_timeout:  s without a heartbeat from an axis -> fault (heartbeats: 100 ms).
-    startup_timeout:    s for the start-up sequence to be confirmed -> else fault.
-    startup_retry:      s between re-sends of unconfirmed start-up requests.
-    reconnect_interval: s between reconnection attempts after the bus was lost.
-    connect_timeout:    s for one TCP connect/handshake probe (socketcand).
-    max_rx_per_poll:    frames processed per `poll` at most (bounds the cycle time).
-    """
-
-    model_config = ConfigDict(extra="forbid")
-
-    interface: str = Field(default="socketcand", min_length=1)
-    channel: str = Field(default="vcan0", min_length=1)
-    bitrate: int | None = Field(default=None, gt=0, le=8_000_000)
-    host: str = Field(default="127.0.0.1", min_length=1)
-    port: int = Field(default=29536, ge=1, le=65535)
-    tcp_tune: bool = True
-    left_node_id: int = Field(default=0, ge=0, le=cs.MAX_NODE_ID)
-    right_node_id: int = Field(default=1, ge=0, le=cs.MAX_NODE_ID)
-    input_mode: Literal["passthrough", "vel_ramp"] = "vel_ramp"
-    heartbeat_timeout: float = Field(default=0.4, gt=0.0, le=60.0)
-    startup_timeout: float = Field(default=3.0, gt=0.0, le=600.0)
-    startup_retry: float = Field(default=0.25, gt=0.0, le=60.0)
-    reconnect_interval: float = Field(default=1.0, gt=0.0, le=600.0)
-    connect_timeout: float = Field(default=1.0, gt=0.0, le=60.0)
-    max_rx_per_poll: int = Field(default=500, ge=1, le=100_000)
-
-    @model_validator(mode="after")
-    def _distinct_nodes(self) -> "CanTransportConfig":
-        if self.left_node_id == self.right_node_id:
-            raise ValueError("left_node_id and right_node_id must differ")
-        return self
 
 
 class RobotGeometry(Protocol):

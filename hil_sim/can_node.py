@@ -43,16 +43,18 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from drivers import cansimple as cs
 from drivers.bearing_udp import BearingUdpSender
-from drivers.odrive_can import CanTransportConfig, make_bus
+from drivers.config import CanTransportConfig
+from drivers.odrive_can import make_bus
 from firmware_py.core.clock import MAX_TIME_SCALE, ScaledClock, TimeScale
 from firmware_py.core.kinematics import body_velocity
 from firmware_py.core.robot import RobotConfig
 from hil_sim.cli_args import loopback_address, parse_pose, positive
+from hil_sim.config import PlantConfig, SensorConfig, WorldConfig
 from hil_sim.events import emit
 from hil_sim.odrive_axis import AxisConfig, OdriveAxis
-from hil_sim.plant import PlantConfig, Unicycle
-from hil_sim.sensor import BearingSensor, SensorConfig
-from hil_sim.world import LandmarkWorld, WorldConfig
+from hil_sim.plant import Unicycle
+from hil_sim.sensor import BearingSensor
+from hil_sim.world import LandmarkWorld
 
 
 class CanNodeConfig(BaseModel):

@@ -35,6 +35,7 @@ from typing import Callable
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from drivers.config import MavlinkTransportConfig
 from drivers.mavlink_protocol import (
     ROVER_MODE_NAMES,
     ROVER_MODES,
@@ -43,12 +44,12 @@ from drivers.mavlink_protocol import (
     mode_name,
     pose_to_ned,
 )
-from drivers.mavlink_rover import MavlinkTransportConfig
 from drivers.mavlink_tlog import TlogWriter
 from firmware_py.core.clock import MAX_TIME_SCALE, ScaledClock, check_time_scale
 from hil_sim.cli_args import loopback_address, positive
+from hil_sim.config import PlantConfig
 from hil_sim.events import emit
-from hil_sim.plant import PlantConfig, Unicycle
+from hil_sim.plant import Unicycle
 
 mavlink = ensure_mavlink2()
 from pymavlink import mavutil  # noqa: E402
@@ -477,8 +478,9 @@ def simulated_scene(seed: int, noise_deg: float = 0.0, *, world_config=None,
     seed to get the taught target view (`tt1d hil` reads ``--target-view`` instead)."""
     import numpy as np
 
-    from hil_sim.sensor import BearingSensor, SensorConfig
-    from hil_sim.world import PAPER_SCENE, LandmarkWorld
+    from hil_sim.config import PAPER_SCENE, SensorConfig
+    from hil_sim.sensor import BearingSensor
+    from hil_sim.world import LandmarkWorld
 
     world_ss, noise_ss = np.random.SeedSequence(int(seed)).spawn(2)
     world = LandmarkWorld.random(np.random.default_rng(world_ss), world_config or PAPER_SCENE,

@@ -34,9 +34,10 @@ from firmware_py.core.tensor import (
     normalize,
 )
 from firmware_py.core.views import form_triplets
-from hil_sim.plant import PlantConfig, Unicycle
-from hil_sim.sensor import BearingSensor, SensorConfig
-from hil_sim.world import PAPER_SCENE, LandmarkWorld, WorldConfig
+from hil_sim.config import PAPER_SCENE, PlantConfig, SensorConfig, WorldConfig
+from hil_sim.plant import Unicycle
+from hil_sim.sensor import BearingSensor
+from hil_sim.world import LandmarkWorld
 
 #: The paper's four initial poses (section V, Table I): x m, z m, phi deg.
 PAPER_POSES: tuple[tuple[float, float, float], ...] = (

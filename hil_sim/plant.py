@@ -20,27 +20,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from firmware_py.core.angles import wrap
-
-
-class PlantConfig(BaseModel):
-    """Limits of the simulated base (None: unlimited). Names follow ros2_control's
-    diff_drive_controller (linear.x.max_velocity, angular.z.max_acceleration...).
-
-    max_velocity:             |v| limit, m/s.
-    max_angular_velocity:     |w| limit, rad/s.
-    max_acceleration:         |dv/dt| limit, m/s^2 (applied per step, zero-order hold).
-    max_angular_acceleration: |dw/dt| limit, rad/s^2.
-    """
-
-    model_config = ConfigDict(extra="forbid")
-
-    max_velocity: float | None = Field(default=None, gt=0.0)
-    max_angular_velocity: float | None = Field(default=None, gt=0.0)
-    max_acceleration: float | None = Field(default=None, gt=0.0)
-    max_angular_acceleration: float | None = Field(default=None, gt=0.0)
+from hil_sim.config import PlantConfig
 
 
 def _finite(name: str, value) -> float:
@@ -51,8 +33,6 @@ def _finite(name: str, value) -> float:
     if not math.isfinite(f):
         raise ValueError(f"{name} is not finite: {value!r}")
     return f
-
-
 
 
 def arc_step(pose, v: float, w: float, dt: float) -> tuple[float, float, float]:

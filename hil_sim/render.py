@@ -19,9 +19,8 @@ Sensor effects (seeded by the numpy `Generator` passed to `render`): exposure ga
 offset, Gaussian blur, Gaussian pixel noise.
 
 Camera side of the simulator (docs/vision.md, "Rendered camera"): `RenderedCamera` (a frame
-grabber rendering a pose callable on the loop's clock), `make_rendered_source` (camera +
-front end + target view -> the loop's `BearingSource`; what `tt1d hil --camera rendered`
-needs), `build_rendered_loop` (the whole image path in one process, for tests).
+grabber rendering a pose callable on the loop's clock) and `teach_rendered`; the app wires
+them to the vision front end and the loop (`firmware_py.app.rendered`).
 """
 
 from __future__ import annotations
@@ -35,7 +34,7 @@ import numpy as np
 
 from firmware_py.core.angles import wrap_array
 from firmware_py.vision.camera_model import CameraConfig, CameraModel
-from hil_sim.render_config import RenderConfig, SceneConfig
+from hil_sim.config import RenderConfig, SceneConfig
 
 
 @dataclass(frozen=True)
@@ -467,67 +466,3 @@ def teach_rendered(renderer: Renderer, frontend, rng: np.random.Generator | None
     """Teach by showing in the simulator: `frames` rendered frames at `pose` (the target,
     default the origin) -> `Frontend.teach` -> a `TargetView`."""
     return frontend.teach([renderer.render(pose, rng).image for _ in range(int(frames))])
-
-
-@dataclass
-class RenderedSource:
-    """A rendered camera wired to the vision front end (see `make_rendered_source`).
-
-    source:   the loop's `BearingSource` (`VisionBearingSource` over `camera`).
-    target:   the `TargetView` in use; `target_frame` is its `BearingFrame` (the loop's
-              view 3).
-    camera:   the `RenderedCamera` (its `period`, `pose_fn`).
-    renderer: the `Renderer` (its `world`, `world_points` for ground truth)."""
-
-    source: object
-    target: object
-    camera: RenderedCamera
-    renderer: Renderer
-
-    @property
-    def target_frame(self):
-        return self.source.target_frame
-
-
-def make_rendered_source(cfg, pose_fn, *, clock, seed=0, target=None,
-                         scene: SceneConfig | None = None, camera: CameraConfig | None = None,
-                         render: RenderConfig | None = None, frontend=None,
-                         frame_period: float | None = None) -> RenderedSource:
-    """The rendered camera of `tt1d hil --camera rendered` and of `build_rendered_loop`.
-
-    cfg:      a validated `firmware_py.app.config.Tt1dConfig` (or None): its sections
-              ``camera``, ``vision``, ``render``, ``scene`` are used unless overridden by
-              the keyword arguments of the same meaning (`frontend` = ``vision``).
-    pose_fn:  () -> (x, z, phi) true pose (m, m, rad) or None while unknown.
-    clock:    the loop's clock (an object with ``now()``, e.g. `firmware_py.core.clock`); frames
-              are stamped with it and rendered at most every `frame_period` s on it
-              (default 1 / ``render.frame_rate_hz``).
-    seed:     an int or `numpy.random.SeedSequence`: seeds the sensor effects (and the
-              teach frames).
-    target:   a `TargetView` (e.g. `TargetView.load(path, CameraModel(cfg.camera))` of a
-              file written by `tt1d teach --camera rendered`); None: taught here at the
-              origin from 3 rendered frames (teach by showing).
-    Raises `TargetViewError` for a target taught with another calibration or detector."""
-    from firmware_py.vision.frontend import Frontend, VisionBearingSource
-
-    def section(value, name, default):
-        if value is not None:
-            return value
-        got = getattr(cfg, name, None) if cfg is not None else None
-        return got if got is not None else default
-
-    cam_cfg = section(camera, "camera", CameraConfig())
-    render_cfg = section(render, "render", RenderConfig())
-    scene_cfg = section(scene, "scene", SceneConfig())
-    front_cfg = section(frontend, "vision", None)
-    cam = CameraModel(cam_cfg)
-    renderer = Renderer(TexturedWorld.from_scene(scene_cfg, render_cfg.texture_resolution), cam,
-                        render_cfg)
-    rng = np.random.default_rng(seed)
-    front = Frontend(cam, None, front_cfg)
-    if target is None:
-        target = teach_rendered(renderer, front, rng)
-    front.set_target(target)
-    period = 1.0 / render_cfg.frame_rate_hz if frame_period is None else float(frame_period)
-    grabber = RenderedCamera(renderer, pose_fn, rng=rng, clock=clock.now, period=period)
-    return RenderedSource(VisionBearingSource(grabber, front), target, grabber, renderer)

@@ -30,11 +30,15 @@ from firmware_py.core.angles import wrap
 from firmware_py.core.clock import TimeScale
 from firmware_py.core.schema import ConfigError, read_yaml, validate
 from firmware_py.data import data_file
+from hil_sim.config import (
+    ROOM_SCENE,
+    PlantConfig,
+    RenderConfig,
+    SceneConfig,
+    SensorConfig,
+    WorldConfig,
+)
 from hil_sim.odrive_axis import AxisConfig
-from hil_sim.plant import PlantConfig
-from hil_sim.render_config import RenderConfig, SceneConfig
-from hil_sim.sensor import SensorConfig
-from hil_sim.world import ROOM_SCENE, WorldConfig
 
 #: The bundled scenario files (package data, ``firmware_py.data``).
 SCENARIO_DIR = data_file("scenarios")
@@ -96,7 +100,7 @@ class Scenario(BaseModel):
                        pose, streamed to the controller process over loopback UDP,
                        `hil_sim.truth_udp`, through the vision front end).
     scene, render:     the textured world and the rendered camera (``camera: rendered``;
-                       `hil_sim.render.SceneConfig`, `RenderConfig`: its ``frame_rate_hz``
+                       `hil_sim.config.SceneConfig`, `RenderConfig`: its ``frame_rate_hz``
                        is the camera's frame rate on the loop clock).
     mavproxy:          route the MAVLink link through MAVProxy (a real ground-station
                        stack: vehicle -> MAVProxy --master, MAVProxy --out -> controller);

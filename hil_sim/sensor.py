@@ -14,30 +14,11 @@ Imperfections, each drawn from the seeded `Generator` given at construction:
 from __future__ import annotations
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from firmware_py.core.frames import BearingFrame
 from firmware_py.core.tensor import bearings_of_points
+from hil_sim.config import SensorConfig
 from hil_sim.world import LandmarkWorld
-
-
-class SensorConfig(BaseModel):
-    """Bearing-sensor imperfections.
-
-    noise_deg:      standard deviation of the Gaussian bearing noise, degrees.
-    outlier_ratio:  probability that a reported feature is a wrong match, [0, 1).
-    dropout_ratio:  probability that a visible feature is missing from a frame, [0, 1).
-    max_range:      landmarks beyond this distance are not seen, m (None: unlimited).
-    min_range:      landmarks nearer than this are not seen, m.
-    """
-
-    model_config = ConfigDict(extra="forbid")
-
-    noise_deg: float = Field(default=0.0, ge=0.0, le=180.0)
-    outlier_ratio: float = Field(default=0.0, ge=0.0, lt=1.0)
-    dropout_ratio: float = Field(default=0.0, ge=0.0, lt=1.0)
-    max_range: float | None = Field(default=None, gt=0.0)
-    min_range: float = Field(default=0.0, ge=0.0)
 
 
 class BearingSensor:

@@ -14,36 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-
-class WorldConfig(BaseModel):
-    """How to draw a random landmark world.
-
-    landmarks:  number of points.
-    min_radius, max_radius: annulus around the target (the origin), m.
-    clearance:  minimum distance of a landmark from the robot's path, m.
-    """
-
-    model_config = ConfigDict(extra="forbid")
-
-    landmarks: int = Field(default=100, ge=1, le=100_000)
-    min_radius: float = Field(default=10.0, ge=0.0)
-    max_radius: float = Field(default=30.0, gt=0.0)
-    clearance: float = Field(default=1.0, ge=0.0)
-
-    @model_validator(mode="after")
-    def _radii(self) -> "WorldConfig":
-        if self.max_radius <= self.min_radius:
-            raise ValueError(f"max_radius ({self.max_radius}) must exceed min_radius "
-                             f"({self.min_radius})")
-        return self
-
-
-#: The paper's scene scale (section V, poses 10-19 m from the target).
-PAPER_SCENE = WorldConfig(landmarks=100, min_radius=10.0, max_radius=30.0, clearance=1.0)
-#: A room, the scale of the later real-robot experiment (start ~1.5 m from the target).
-ROOM_SCENE = WorldConfig(landmarks=100, min_radius=1.5, max_radius=6.0, clearance=0.3)
+from hil_sim.config import WorldConfig
 
 
 def distance_to_polyline(points: np.ndarray, path: np.ndarray) -> np.ndarray:

@@ -14,7 +14,8 @@ import json
 import time
 
 from drivers.base import DriverError
-from drivers.mavlink_rover import MavlinkRoverDriver, MavlinkTransportConfig
+from drivers.config import MavlinkTransportConfig
+from drivers.mavlink_rover import MavlinkRoverDriver
 
 COUNTERS = ("rx", "ignored_foreign", "bad_data", "tx_setpoints")
 

@@ -17,12 +17,12 @@ from drivers.bearing_udp import (
     HEADER,
     MAGIC,
     MAX_FEATURES,
-    BearingUdpConfig,
     BearingUdpSender,
     BearingUdpSource,
     decode_frame,
     encode_frame,
 )
+from drivers.config import BearingUdpConfig
 from firmware_py.core.frames import BadFrameError, BearingFrame
 
 

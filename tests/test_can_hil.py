@@ -26,8 +26,9 @@ import numpy as np
 import pytest
 
 from drivers import cansimple as cs
-from drivers.bearing_udp import BearingUdpConfig, BearingUdpSource
-from drivers.odrive_can import CanTransportConfig, OdriveCanDriver
+from drivers.bearing_udp import BearingUdpSource
+from drivers.config import BearingUdpConfig, CanTransportConfig
+from drivers.odrive_can import OdriveCanDriver
 from firmware_py.core.robot import RobotConfig
 from firmware_py.data import data_file
 from hil_sim.events import parse_event

@@ -228,7 +228,8 @@ def test_bus_lost_fault_is_one_readable_line_without_python_cans_traceback():
     fault (and so the loop's) keeps only the message (integration finding)."""
     import can
 
-    from drivers.odrive_can import CanTransportConfig, OdriveCanDriver
+    from drivers.config import CanTransportConfig
+    from drivers.odrive_can import OdriveCanDriver
     from firmware_py.core.robot import RobotConfig
 
     class ResetBus(can.BusABC):

@@ -13,9 +13,8 @@ import pytest
 
 from firmware_py.core.control import ControllerConfig
 from firmware_py.core.tensor import EstimationConfig
+from hil_sim.config import PAPER_SCENE, ROOM_SCENE, SensorConfig
 from hil_sim.offline import PAPER_POSES, SimulationConfig, run
-from hil_sim.sensor import SensorConfig
-from hil_sim.world import PAPER_SCENE, ROOM_SCENE
 
 #: config/default.yaml's controller section (docs/control.md, "Room scale").
 ROOM = dict(tau=12.0, metric_normaliser=1.5, bootstrap_speed=0.05, bootstrap_max_duration=25.0,

@@ -23,8 +23,9 @@ from pathlib import Path
 
 import pytest
 
+from drivers.config import MavlinkTransportConfig
 from drivers.mavlink_protocol import TYPE_MASK_VELOCITY_YAW_RATE, ensure_mavlink2
-from drivers.mavlink_rover import MavlinkRoverDriver, MavlinkTransportConfig
+from drivers.mavlink_rover import MavlinkRoverDriver
 from hil_sim.events import parse_event
 
 pytestmark = pytest.mark.hil

@@ -15,6 +15,7 @@ import pytest
 from pydantic import ValidationError
 
 from drivers.base import DriverError
+from drivers.config import MavlinkTransportConfig
 from drivers.mavlink_protocol import (
     ROVER_MODES,
     TYPE_MASK_VELOCITY_YAW_RATE,
@@ -24,9 +25,9 @@ from drivers.mavlink_protocol import (
     paper_velocity,
     pose_to_ned,
 )
-from drivers.mavlink_rover import MavlinkRoverDriver, MavlinkTransportConfig
+from drivers.mavlink_rover import MavlinkRoverDriver
+from hil_sim.config import PlantConfig
 from hil_sim.mavlink_vehicle import MavlinkVehicle, MavlinkVehicleConfig
-from hil_sim.plant import PlantConfig
 
 mavlink = ensure_mavlink2()
 GUIDED, HOLD = ROVER_MODES["GUIDED"], ROVER_MODES["HOLD"]

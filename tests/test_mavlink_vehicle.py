@@ -12,8 +12,9 @@ import pytest
 from pydantic import ValidationError
 
 from drivers.mavlink_protocol import ROVER_MODES, TYPE_MASK_VELOCITY_YAW_RATE, ensure_mavlink2
+from hil_sim.config import PlantConfig
 from hil_sim.mavlink_vehicle import MavlinkVehicle, MavlinkVehicleConfig, RoverModel
-from hil_sim.plant import PlantConfig, arc_step
+from hil_sim.plant import arc_step
 
 mavlink = ensure_mavlink2()
 GUIDED, HOLD, MANUAL = ROVER_MODES["GUIDED"], ROVER_MODES["HOLD"], ROVER_MODES["MANUAL"]
@@ -324,7 +325,8 @@ def test_signed_vehicle_drops_unsigned_and_wrongly_signed_commands():
 
 
 def test_endpoint_publishes_bearing_frames_of_the_true_pose():
-    from drivers.bearing_udp import BearingUdpConfig, BearingUdpSender, BearingUdpSource
+    from drivers.bearing_udp import BearingUdpSender, BearingUdpSource
+    from drivers.config import BearingUdpConfig
     from firmware_py.core.tensor import bearings_of_points
     from hil_sim.mavlink_vehicle import simulated_scene
 

@@ -16,7 +16,8 @@ from pydantic import ValidationError
 
 from drivers import cansimple as cs
 from drivers.base import DriverError
-from drivers.odrive_can import CanTransportConfig, OdriveCanDriver
+from drivers.config import CanTransportConfig
+from drivers.odrive_can import OdriveCanDriver
 from firmware_py.core.kinematics import wheel_speeds
 from firmware_py.core.robot import RobotConfig
 from hil_sim.can_node import BaseNode, CanNodeConfig

@@ -11,7 +11,7 @@ import pytest
 from pydantic import ValidationError
 
 from drivers import cansimple as cs
-from drivers.odrive_can import CanTransportConfig
+from drivers.config import CanTransportConfig
 from firmware_py.core.kinematics import wheel_speeds
 from firmware_py.core.robot import RobotConfig
 from hil_sim.can_node import BaseNode, CanNodeConfig

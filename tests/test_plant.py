@@ -8,7 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_py.core.angles import wrap
-from hil_sim.plant import PlantConfig, Unicycle, arc_step
+from hil_sim.config import PlantConfig
+from hil_sim.plant import Unicycle, arc_step
 
 
 def rk4(pose, v, w, dt, n=2000):

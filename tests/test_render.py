@@ -11,8 +11,8 @@ from drivers.camera import CapturedFrame
 from firmware_py.core.angles import wrap_array
 from firmware_py.core.tensor import bearings_of_points
 from firmware_py.vision.camera_model import CameraConfig, CameraModel
+from hil_sim.config import RenderConfig, SceneConfig
 from hil_sim.render import Post, RenderedCamera, Renderer, TexturedWorld, Wall
-from hil_sim.render_config import RenderConfig, SceneConfig
 
 
 def one_post_world(x, z, radius=0.3):

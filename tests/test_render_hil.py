@@ -12,9 +12,9 @@ import pytest
 
 from drivers.base import DriverError
 from drivers.camera import CameraCapture, CapturedFrame
-from drivers.camera_config import CaptureConfig
+from drivers.config import CaptureConfig
 from firmware_py.app.config import load_config
-from firmware_py.app.wiring import build_rendered_loop
+from firmware_py.app.rendered import build_rendered_loop
 from firmware_py.core.clock import SimClock
 from firmware_py.runtime.loop import Phase
 from hil_sim.render import RenderedCamera
@@ -167,9 +167,9 @@ def test_unreadable_camera_file_through_the_loop(cfg, tmp_path, caplog):
 def test_rendered_source_for_the_hil_command(cfg, tmp_path):
     """`make_rendered_source`: what `tt1d hil --camera rendered` uses in the controller
     process: a pose callable in, a BearingSource out, framed on the loop's clock."""
+    from firmware_py.app.rendered import make_rendered_source
     from firmware_py.vision.camera_model import CameraConfig, CameraModel
     from firmware_py.vision.target_view import TargetView, TargetViewError
-    from hil_sim.render import make_rendered_source
 
     clock = SimClock()
     pose = {"p": None}

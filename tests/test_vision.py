@@ -18,11 +18,11 @@ from firmware_py.core.frames import BearingFrame
 from firmware_py.core.tensor import bearings_of_points
 from firmware_py.core.views import form_triplets
 from firmware_py.vision.camera_model import CameraConfig, CameraModel
+from firmware_py.vision.config import FrontendConfig
 from firmware_py.vision.frontend import Frontend, VisionBearingSource, VisionError
-from firmware_py.vision.frontend_config import FrontendConfig
 from firmware_py.vision.target_view import TargetView, TargetViewError
+from hil_sim.config import SceneConfig
 from hil_sim.render import Renderer, TexturedWorld
-from hil_sim.render_config import SceneConfig
 
 # ----------------------------------------------------------------------------- camera model
 

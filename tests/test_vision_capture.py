@@ -10,7 +10,7 @@ import pytest
 
 from drivers.base import DriverError
 from drivers.camera import CameraCapture, to_grey
-from drivers.camera_config import CaptureConfig
+from drivers.config import CaptureConfig
 
 
 def _images(n, h=48, w=64):

@@ -19,8 +19,8 @@ from firmware_py.core.views import form_triplets
 from firmware_py.vision.camera_model import CameraConfig, CameraModel
 from firmware_py.vision.frontend import Frontend
 from firmware_py.vision.target_view import TargetView, TargetViewError
+from hil_sim.config import SceneConfig
 from hil_sim.render import Renderer, TexturedWorld
-from hil_sim.render_config import SceneConfig
 
 
 @pytest.fixture(scope="module")

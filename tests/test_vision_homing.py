@@ -2,7 +2,7 @@
 
 Teach by showing first: `tt1d teach --camera rendered` writes the target view file at the
 origin (the target); the file is loaded back (`TargetView.load`, calibration checked) and
-the full image path runs in the simulator (`firmware_py.app.wiring.build_rendered_loop`): true
+the full image path runs in the simulator (`firmware_py.app.rendered.build_rendered_loop`): true
 pose -> rendered image -> front end -> triplets -> online estimator -> controller ->
 supervisor -> FakeBase -> plant. A `SimClock` makes the run exact and faster than real
 time (about 200 frames per run). The configuration is config/default.yaml (room scale)
@@ -22,7 +22,7 @@ import yaml
 
 from firmware_py.app.cli import main
 from firmware_py.app.config import load_config
-from firmware_py.app.wiring import build_rendered_loop
+from firmware_py.app.rendered import build_rendered_loop
 from firmware_py.core.clock import SimClock
 from firmware_py.runtime.phases import Phase
 from firmware_py.vision.camera_model import CameraModel

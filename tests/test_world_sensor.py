@@ -8,8 +8,9 @@ import pytest
 from firmware_py.core.angles import wrap_array
 from firmware_py.core.frames import BearingFrame
 from firmware_py.core.tensor import bearings_of_points
-from hil_sim.sensor import BearingSensor, SensorConfig
-from hil_sim.world import PAPER_SCENE, ROOM_SCENE, LandmarkWorld, WorldConfig, distance_to_polyline
+from hil_sim.config import PAPER_SCENE, ROOM_SCENE, SensorConfig, WorldConfig
+from hil_sim.sensor import BearingSensor
+from hil_sim.world import LandmarkWorld, distance_to_polyline
 
 
 def test_random_world_is_seeded_and_in_annulus():

@@ -12,34 +12,39 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-# Sub-command modules, in the order `tt1d --help` lists them.
-COMMAND_MODULES: tuple[str, ...] = (
-    "simulate",
-    "paper_table",
-    "run",
-    "check_config",
-    "report",
-    "teach",
-    "hil",
-)
+#: Sub-commands and their modules under `firmware_py.app`, in the order `tt1d --help`
+#: lists them.
+COMMANDS: dict[str, str] = {
+    "simulate": "simulate",
+    "paper-table": "paper_table",
+    "run": "run",
+    "check-config": "check_config",
+    "report": "report",
+    "teach": "teach",
+    "hil": "hil",
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(commands: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The parser with the given sub-commands (None: all). Only their modules are
+    imported: ``tt1d run`` on a robot loads no renderer, OpenCV or matplotlib."""
     parser = argparse.ArgumentParser(
         prog="tt1d",
         description="Visual homing with the 1D trifocal tensor.",
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        module = importlib.import_module(f"firmware_py.app.{name}")
+    for name in COMMANDS if commands is None else commands:
+        module = importlib.import_module(f"firmware_py.app.{COMMANDS[name]}")
         module.register(subparsers)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    chosen = [argv[0]] if argv and argv[0] in COMMANDS else None
+    parser = build_parser(chosen)
     args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
+    if args.command is None:
         parser.print_help(sys.stderr)
         return 2
     return int(args.func(args) or 0)

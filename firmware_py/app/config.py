@@ -31,10 +31,12 @@ from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from drivers.bearing_udp import BearingUdpConfig
-from drivers.camera_config import CaptureConfig
-from drivers.mavlink_rover import MavlinkTransportConfig
-from drivers.odrive_can import CanTransportConfig
+from drivers.config import (
+    BearingUdpConfig,
+    CanTransportConfig,
+    CaptureConfig,
+    MavlinkTransportConfig,
+)
 from firmware_py.core.control import ControllerConfig
 from firmware_py.core.robot import RobotConfig
 from firmware_py.core.schema import ConfigError, parse_yaml, read_yaml, validate
@@ -43,11 +45,15 @@ from firmware_py.data import data_file
 from firmware_py.runtime.loop import LoopConfig
 from firmware_py.runtime.supervisor import SupervisorConfig
 from firmware_py.vision.camera_model import CameraConfig
-from firmware_py.vision.frontend_config import FrontendConfig
-from hil_sim.plant import PlantConfig
-from hil_sim.render_config import RenderConfig, SceneConfig
-from hil_sim.sensor import SensorConfig
-from hil_sim.world import ROOM_SCENE, WorldConfig
+from firmware_py.vision.config import FrontendConfig
+from hil_sim.config import (
+    ROOM_SCENE,
+    PlantConfig,
+    RenderConfig,
+    SceneConfig,
+    SensorConfig,
+    WorldConfig,
+)
 
 #: The embedded default configuration (the in-process simulator), package data.
 DEFAULT_CONFIG = "default.yaml"

@@ -26,8 +26,8 @@ from firmware_py.core.control import ControllerConfig
 from firmware_py.core.schema import ConfigError, read_yaml, validate
 from firmware_py.core.tensor import EstimationConfig
 from hil_sim.cli_args import BadArgument, count, non_negative, parse_pose, positive, ratio, seed
+from hil_sim.config import PlantConfig
 from hil_sim.offline import SimulationConfig, SimulationResult, run
-from hil_sim.plant import PlantConfig
 
 
 def pose_arg(text: str) -> tuple[float, float, float]:

@@ -36,7 +36,6 @@ import numpy as np
 
 from drivers.base import BaseDriver, BearingSource, DriverError
 from drivers.bearing_udp import BearingUdpSource
-from drivers.fakes import FakeBase, SensorBearingSource
 from firmware_py.app.config import Tt1dConfig, resolved
 from firmware_py.core.clock import Clock, MonotonicClock, ScaledClock
 from firmware_py.core.control import HomingController
@@ -46,13 +45,7 @@ from firmware_py.core.schema import ConfigError
 from firmware_py.runtime.loop import FirmwareLoop
 from firmware_py.runtime.records import RunRecord
 from firmware_py.runtime.supervisor import Supervisor
-from firmware_py.vision.camera_model import CameraConfig
 from firmware_py.vision.target_view import TargetViewError, load_target_view
-from hil_sim.plant import Unicycle
-from hil_sim.render import Renderer, make_rendered_source
-from hil_sim.render_config import RenderConfig, SceneConfig
-from hil_sim.sensor import BearingSensor
-from hil_sim.world import LandmarkWorld
 
 log = logging.getLogger("tt1d.wiring")
 
@@ -95,7 +88,9 @@ def target_view(cfg: Tt1dConfig) -> BearingFrame | None:
 
 
 def build_transport(cfg: Tt1dConfig, clock: Clock) -> Transport:
-    """Build the transport of a validated configuration on `clock`."""
+    """Build the transport of a validated configuration on `clock`. Only the configured
+    transport's modules are imported: a robot on CAN loads neither pymavlink nor the
+    simulator, the in-process simulator no protocol library."""
     t = cfg.transport
     target = target_view(cfg)
     if t.kind == "sim":
@@ -123,6 +118,11 @@ def build_transport(cfg: Tt1dConfig, clock: Clock) -> Transport:
 
 
 def _build_sim(cfg: Tt1dConfig, clock: Clock, target: BearingFrame | None) -> Transport:
+    from drivers.fakes import FakeBase, SensorBearingSource
+    from hil_sim.plant import Unicycle
+    from hil_sim.sensor import BearingSensor
+    from hil_sim.world import LandmarkWorld
+
     t = cfg.transport
     x, z, phi_deg = t.initial_pose
     c1 = (float(x), float(z), math.radians(phi_deg))
@@ -199,46 +199,3 @@ def build_loop(cfg: Tt1dConfig, *, clock: Clock | None = None,
                         target=transport.target, clock=clock, estimator=estimator,
                         record=rec, estops=estops)
     return Built(loop=loop, transport=transport, record=rec)
-
-
-@dataclass
-class RenderedHil:
-    """A firmware loop whose bearings come from rendered images (see `build_rendered_loop`)."""
-
-    loop: FirmwareLoop
-    plant: Unicycle
-    base: FakeBase
-    source: BearingSource     # firmware_py.vision.frontend.VisionBearingSource
-    renderer: Renderer
-    target: object            # firmware_py.vision.target_view.TargetView
-
-
-def build_rendered_loop(cfg: Tt1dConfig, initial_pose, *, clock: Clock,
-                        scene: SceneConfig | None = None, camera: CameraConfig | None = None,
-                        render: RenderConfig | None = None, frontend=None, target=None,
-                        frame_period: float | None = None, seed: int = 0, grabber=None,
-                        record: RunRecord | None = None) -> RenderedHil:
-    """The full image path in the simulator: plant -> rendered image -> front end ->
-    triplets -> estimator -> controller -> supervisor -> FakeBase driving the plant.
-
-    cfg: robot, controller, estimation, loop, supervisor, the sim transport's plant /
-    arm_polls, and the vision sections camera, vision, render, scene unless overridden by
-    the keyword arguments; initial_pose (x m, z m, phi rad). Without `target`, the target
-    is taught at the origin from 3 rendered frames (teach by showing). `frame_period` (s,
-    default 1 / render.frame_rate_hz) is the camera period on `clock`. `grabber` replaces
-    the rendered camera (bad-camera tests); `record`: an optional run record."""
-    render_ss, est_ss = np.random.SeedSequence(int(seed)).spawn(2)
-    t = cfg.transport
-    plant = Unicycle(tuple(float(p) for p in initial_pose), getattr(t, "plant", None))
-    rendered = make_rendered_source(cfg, lambda: plant.pose, clock=clock, seed=render_ss,
-                                    target=target, scene=scene, camera=camera, render=render,
-                                    frontend=frontend, frame_period=frame_period)
-    source = rendered.source
-    if grabber is not None:
-        source = type(source)(grabber, source.frontend)
-    base = FakeBase(arm_polls=getattr(t, "arm_polls", 3), plant=plant)
-    transport = Transport(driver=base, source=source, target=source.target_frame,
-                          rng=np.random.default_rng(est_ss), phi1=float(initial_pose[2]),
-                          truth=lambda: plant.pose)
-    built = build_loop(cfg, clock=clock, transport=transport, record=record or False)
-    return RenderedHil(built.loop, plant, base, source, rendered.renderer, rendered.target)

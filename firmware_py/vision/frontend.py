@@ -39,7 +39,7 @@ import numpy as np
 from drivers.base import BearingSource, DriverError
 from firmware_py.core.frames import BearingFrame
 from firmware_py.vision.camera_model import CameraModel
-from firmware_py.vision.frontend_config import FrontendConfig
+from firmware_py.vision.config import FrontendConfig
 from firmware_py.vision.target_view import TargetView, TargetViewError
 
 log = logging.getLogger("tt1d.vision")

@@ -60,10 +60,10 @@ from firmware_py.app.hil.processes import (
     free_udp_port,
     pose_of,
 )
-from firmware_py.app.hil.rendered_camera import build_rendered_source
 from firmware_py.app.hil.result import format_result
 from firmware_py.app.hil.run import build_scenario, run_hil
 from firmware_py.app.hil.simulator_command import kernel_can_unavailable, simulator_args
+from firmware_py.app.rendered import build_rendered_source
 from firmware_py.app.usage import UsageError
 from firmware_py.core.clock import MAX_TIME_SCALE
 from hil_sim.cli_args import pose_deg

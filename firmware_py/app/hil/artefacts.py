@@ -26,7 +26,7 @@ def save_run_record(record_dir: Path, workdir: Path, sc, summary: dict,
                     rendered=None) -> None:
     """Move the simulator's files of ``workdir`` into ``record_dir`` and write
     ``scenario.yaml`` and ``hil.json``; with the rendered camera (``rendered``:
-    `hil_sim.render.make_rendered_source`'s result) also ``target_view_rendered.npz``."""
+    `firmware_py.app.rendered.make_rendered_source`'s result) also ``target_view_rendered.npz``."""
     from firmware_py.runtime.records import write_json_atomic
 
     for name, dest in RUN_FILES:

@@ -39,9 +39,9 @@ from firmware_py.app.hil.processes import (
     SimulatorProcess,
     free_udp_port,
 )
-from firmware_py.app.hil.rendered_camera import build_rendered_source
 from firmware_py.app.hil.result import final_truth, loop_summary, verdict
 from firmware_py.app.hil.simulator_command import kernel_can_unavailable, simulator_args
+from firmware_py.app.rendered import build_rendered_source
 from firmware_py.app.usage import UsageError
 
 log = logging.getLogger("tt1d.hil")

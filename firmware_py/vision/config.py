@@ -1,5 +1,6 @@
-"""The feature front end's section (YAML ``vision``), apart from the front end so that
-reading a configuration does not load OpenCV."""
+"""The vision configuration sections (pydantic only: reading a configuration loads no
+OpenCV): `FrontendConfig`, section ``vision`` (`firmware_py.vision.frontend`). The
+``camera`` section, `CameraConfig`, stays beside `camera_model.CameraModel` (numpy only)."""
 
 from __future__ import annotations
 

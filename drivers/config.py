@@ -1,0 +1,180 @@
+"""The transports' configuration sections (pydantic; no protocol library is imported, so
+reading a configuration loads neither python-can, cantools, pymavlink nor OpenCV).
+
+* `CanTransportConfig`: section ``transport.can`` (`drivers.odrive_can`);
+* `MavlinkTransportConfig`: section ``transport.mavlink`` (`drivers.mavlink_rover`);
+* `BearingUdpConfig`: section ``transport.bearing_udp`` (`drivers.bearing_udp`);
+* `CaptureConfig`: section ``capture`` (`drivers.camera`).
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+#: CANSimple node ids are 6 bits (the arbitration id is node_id << 5 | cmd_id).
+MAX_NODE_ID = 0x3F
+#: The bearing frames' default UDP port.
+BEARING_UDP_PORT = 29537
+#: Rover custom modes the driver uses by default (ArduPilot Rover: GUIDED 15, HOLD 4).
+GUIDED_MODE, HOLD_MODE = 15, 4
+
+
+class CanTransportConfig(BaseModel):
+    """The CAN transport to the ODrive base (YAML section ``can``).
+
+    interface:          python-can interface: ``socketcand`` (TCP, the simulator's
+                        endpoint), ``socketcan`` (kernel vcan0/can0), ``virtual``
+                        (in-process, tests) or any other python-can interface name.
+    channel:            CAN channel (``vcan0``, ``can0``; the socketcand bus name).
+    bitrate:            bit/s, passed to interfaces that set it (None: not passed;
+                        SocketCAN's is set with ``ip link``).
+    host, port:         socketcand server (127.0.0.1:29536 for the simulator).
+    tcp_tune:           socketcand: TCP_NODELAY/QUICKACK (low latency).
+    left_node_id,
+    right_node_id:      CANSimple node ids of the two axes (0..63, distinct).
+    input_mode:         ODrive input mode for velocity control.
+    heartbeat_timeout:  s without a heartbeat from an axis -> fault (heartbeats: 100 ms).
+    startup_timeout:    s for the start-up sequence to be confirmed -> else fault.
+    startup_retry:      s between re-sends of unconfirmed start-up requests.
+    reconnect_interval: s between reconnection attempts after the bus was lost.
+    connect_timeout:    s for one TCP connect/handshake probe (socketcand).
+    max_rx_per_poll:    frames processed per `poll` at most (bounds the cycle time).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    interface: str = Field(default="socketcand", min_length=1)
+    channel: str = Field(default="vcan0", min_length=1)
+    bitrate: int | None = Field(default=None, gt=0, le=8_000_000)
+    host: str = Field(default="127.0.0.1", min_length=1)
+    port: int = Field(default=29536, ge=1, le=65535)
+    tcp_tune: bool = True
+    left_node_id: int = Field(default=0, ge=0, le=MAX_NODE_ID)
+    right_node_id: int = Field(default=1, ge=0, le=MAX_NODE_ID)
+    input_mode: Literal["passthrough", "vel_ramp"] = "vel_ramp"
+    heartbeat_timeout: float = Field(default=0.4, gt=0.0, le=60.0)
+    startup_timeout: float = Field(default=3.0, gt=0.0, le=600.0)
+    startup_retry: float = Field(default=0.25, gt=0.0, le=60.0)
+    reconnect_interval: float = Field(default=1.0, gt=0.0, le=600.0)
+    connect_timeout: float = Field(default=1.0, gt=0.0, le=60.0)
+    max_rx_per_poll: int = Field(default=500, ge=1, le=100_000)
+
+    @model_validator(mode="after")
+    def _distinct_nodes(self) -> "CanTransportConfig":
+        if self.left_node_id == self.right_node_id:
+            raise ValueError("left_node_id and right_node_id must differ")
+        return self
+
+
+# --------------------------------------------------------------------- configuration
+_CONN_RE = re.compile(r"^(udpin|udpout|udp|tcp|tcpin):([A-Za-z0-9_.\-]+):(\d{1,5})$")
+
+
+class MavlinkTransportConfig(BaseModel):
+    """MAVLink link to an ArduPilot Rover (the `mavlink` transport section).
+
+    connection:         pymavlink connection string: `udpin:HOST:PORT` (listen; default,
+                        where SITL/MAVProxy send), `udpout:HOST:PORT`, `tcp:HOST:PORT`,
+                        `tcpin:HOST:PORT`, or a serial device (`/dev/ttyACM0`, `COM3`).
+    baud:               serial baud rate, bit/s (serial devices only).
+    source_system:      our system id (a companion computer normally shares the vehicle's).
+    source_component:   our component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER).
+    target_system:      the vehicle's system id; messages from other systems are ignored.
+    target_component:   the autopilot's component id (1 = MAV_COMP_ID_AUTOPILOT1).
+    heartbeat_rate:     our HEARTBEAT rate, Hz.
+    heartbeat_timeout:  s to wait for the first vehicle heartbeat after `arm`.
+    link_timeout:       s without a vehicle heartbeat before the link is declared lost.
+    ack_timeout:        s to wait for a COMMAND_ACK before resending the command.
+    command_retries:    resends of an unanswered or temporarily rejected command.
+    guided_mode:        custom mode number of GUIDED (Rover: 15).
+    hold_mode:          custom mode number asked for on stop (Rover HOLD: 4).
+    signing_key:        MAVLink 2 signing secret, 64 hex digits (32 bytes); None: unsigned.
+    signing_link_id:    link id put in our signatures (0..255).
+    record_tlog:        path of a .tlog recording every message sent and received; None: off.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    connection: str = "udpin:127.0.0.1:14550"
+    baud: int = Field(default=115200, ge=1200, le=12_000_000)
+    source_system: int = Field(default=1, ge=1, le=255)
+    source_component: int = Field(default=191, ge=1, le=255)
+    target_system: int = Field(default=1, ge=1, le=255)
+    target_component: int = Field(default=1, ge=1, le=255)
+    heartbeat_rate: float = Field(default=1.0, gt=0.0, le=50.0)
+    heartbeat_timeout: float = Field(default=10.0, gt=0.0, le=600.0)
+    link_timeout: float = Field(default=3.0, gt=0.0, le=60.0)
+    ack_timeout: float = Field(default=1.0, gt=0.0, le=30.0)
+    command_retries: int = Field(default=3, ge=0, le=20)
+    guided_mode: int = Field(default=GUIDED_MODE, ge=0, le=255)
+    hold_mode: int = Field(default=HOLD_MODE, ge=0, le=255)
+    signing_key: str | None = None
+    signing_link_id: int = Field(default=1, ge=0, le=255)
+    record_tlog: str | None = None
+
+    @field_validator("connection")
+    @classmethod
+    def _connection(cls, value: str) -> str:
+        value = value.strip()
+        m = _CONN_RE.match(value)
+        if m:
+            if not 0 < int(m.group(3)) < 65536:
+                raise ValueError(f"port out of range in {value!r}")
+            return value
+        if re.match(r"^(/dev/\S+|COM\d+)$", value):
+            return value
+        raise ValueError(
+            f"connection {value!r} is not udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+            "tcpin:HOST:PORT or a serial device (/dev/..., COMn)")
+
+    @field_validator("signing_key")
+    @classmethod
+    def _key(cls, value: str | None) -> str | None:
+        if value is None:
+            return None
+        value = value.strip()
+        if not re.fullmatch(r"[0-9a-fA-F]{64}", value):
+            raise ValueError("signing_key must be 64 hex digits (a 32-byte secret)")
+        return value.lower()
+
+    @property
+    def signing_secret(self) -> bytes | None:
+        return bytes.fromhex(self.signing_key) if self.signing_key else None
+
+
+class BearingUdpConfig(BaseModel):
+    """Bearing frames received over UDP (YAML section ``bearing_udp``).
+
+    host, port:           address to listen on (127.0.0.1; port 0: ephemeral).
+    max_packets_per_poll: datagrams read per `poll` at most (bounds the cycle time).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    host: str = Field(default="127.0.0.1", min_length=1)
+    port: int = Field(default=BEARING_UDP_PORT, ge=0, le=65535)
+    max_packets_per_poll: int = Field(default=256, ge=1, le=100_000)
+
+
+class CaptureConfig(BaseModel):
+    """Capture section (YAML ``capture``).
+
+    source:       device index (int), video file, stream URL, or directory of images.
+    fps:          pacing of files and directories, frames/s (None: the file's rate, 10 for
+                  directories); for devices a requested rate (0/None: leave as is).
+    loop:         rewind a file / directory at its end (else the source ends: error).
+    width, height: requested device resolution, px (None: leave as is).
+    open_timeout: s to wait for the first frame in `open()`.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    source: int | str = 0
+    fps: float | None = Field(None, ge=0.0, le=1000.0)
+    loop: bool = False
+    width: int | None = Field(None, ge=1)
+    height: int | None = Field(None, ge=1)
+    open_timeout: float = Field(3.0, gt=0.0, le=60.0)
