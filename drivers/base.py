@@ -23,6 +23,8 @@ import abc
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from firmware_py.core.frames import BearingFrame
 
 #: Severities of `BaseDriver.notify`, on the syslog / MAV_SEVERITY scale (0 emergency .. 7 debug).
@@ -110,3 +112,24 @@ class BaseDriver(abc.ABC):
 
     def close(self) -> None:  # noqa: B027 - optional hook, nothing to release by default
         """Release the transport (after `stop`)."""
+
+
+@dataclass(frozen=True)
+class CapturedFrame:
+    """A grey image (h, w) uint8, its capture stamp (s, loop clock) and sequence number."""
+
+    image: np.ndarray
+    stamp: float
+    seq: int
+
+
+class FrameGrabber(abc.ABC):
+    """A camera (device, file, directory, rendered): hands over each new frame once."""
+
+    @abc.abstractmethod
+    def grab(self) -> CapturedFrame | None:
+        """The newest frame not handed over yet, or None. Never blocks; raises
+        `DriverError` when the camera failed."""
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release the camera."""

@@ -23,25 +23,15 @@ import contextlib
 import math
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from drivers.base import DriverError
+from drivers.base import CapturedFrame, DriverError, FrameGrabber
 from drivers.config import CaptureConfig
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm")
-
-
-@dataclass(frozen=True)
-class CapturedFrame:
-    """A grey image (h, w) uint8, its capture stamp (s, loop clock) and sequence number."""
-
-    image: np.ndarray
-    stamp: float
-    seq: int
 
 
 def to_grey(image) -> np.ndarray | None:
@@ -87,7 +77,7 @@ class _DirectoryReader:
         self.files = []
 
 
-class CameraCapture:
+class CameraCapture(FrameGrabber):
     """Threaded capture that always hands over the newest frame (see module doc)."""
 
     def __init__(self, config: CaptureConfig | None = None, *, clock=time.monotonic):

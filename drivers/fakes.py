@@ -17,7 +17,6 @@
 from __future__ import annotations
 
 import math
-import threading
 from collections.abc import Callable
 
 from drivers.base import BaseDriver, BaseFeedback, BearingSource, DriverError
@@ -89,36 +88,6 @@ class FakeBase(BaseDriver):
         self._v = self._w = 0.0
         self._armed = False
         self._arm_calls = 0
-
-    def close(self) -> None:
-        self.closed = True
-
-    # helpers for tests
-    @property
-    def last_command(self) -> tuple[float, float, float] | None:
-        return self.commands[-1] if self.commands else None
-
-
-class QueueBearingSource(BearingSource):
-    """Frames pushed with `push` (thread-safe); `poll` returns the newest, drops older."""
-
-    def __init__(self):
-        self._lock = threading.Lock()
-        self._newest: BearingFrame | object | None = None
-        self.dropped = 0
-        self.closed = False
-
-    def push(self, frame) -> None:
-        """Queue a frame (anything: the loop must cope with garbage too)."""
-        with self._lock:
-            if self._newest is not None:
-                self.dropped += 1
-            self._newest = frame
-
-    def poll(self):
-        with self._lock:
-            frame, self._newest = self._newest, None
-        return frame
 
     def close(self) -> None:
         self.closed = True

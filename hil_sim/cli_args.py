@@ -72,6 +72,11 @@ def ratio(text: str) -> float:
     return number(text, 0.0, False, 1.0, True)
 
 
+def fraction(text: str) -> float:
+    """A fraction in [0, 1]."""
+    return number(text, 0.0, False, 1.0, False)
+
+
 def integer(text: str, lo: int) -> int:
     """An integer >= lo."""
     try:

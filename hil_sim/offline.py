@@ -25,6 +25,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from firmware_py.core.angles import wrap
+from firmware_py.core.control import ControllerConfig, ControlResult, HomingController
 from firmware_py.core.estimator import OnlineEstimator
 from firmware_py.core.tensor import (
     EstimationConfig,
@@ -71,21 +72,17 @@ class SimulationConfig(BaseModel):
     success_heading_deg: float = Field(default=1.0, gt=0.0)
 
 
-class StepOutput(Protocol):
-    """What the runner reads of a controller step (`firmware_py.core.control.ControlOutput`):
-    v m/s, w rad/s, done, the active law's name ("none" when it has none; then
-    ``diagnostics["law"]``, a name or a `control.LAW_CODES` value, is read) and the
-    diagnostics recorded in the trace."""
+class StepOutput(ControlResult, Protocol):
+    """A controller step as the loop reads it (`firmware_py.core.control.ControlResult`)
+    plus the active law's name, for the switch time ("none" when it has none; then
+    ``diagnostics["law"]``, a name or a `control.LAW_CODES` value, is read)."""
 
-    v: float
-    w: float
-    done: bool
     law: str
-    diagnostics: dict
 
 
 class Controller(Protocol):
-    """What the runner needs (firmware_py.core.control.HomingController)."""
+    """What the runner drives (`firmware_py.core.control.HomingController`): only
+    `step`, a fresh controller per run (no `reset`)."""
 
     def step(self, t: float, estimate: TensorEstimate | None) -> StepOutput: ...
 
@@ -210,7 +207,6 @@ def _diag_value(value) -> float:
 
 def make_controller(controller_config, initial_pose):
     """A `HomingController` for the config; phi1 (rad) is passed only in phi1_mode "known"."""
-    from firmware_py.core.control import HomingController
     phi1 = float(initial_pose[2]) if controller_config.phi1_mode == "known" else None
     return HomingController(controller_config, phi1=phi1)
 
@@ -236,7 +232,6 @@ def run(initial_pose, controller_config=None, config: SimulationConfig | None = 
         raise ValueError("initial position coincides with the target")
     if controller is None:
         if controller_config is None:
-            from firmware_py.core.control import ControllerConfig
             controller_config = ControllerConfig()
         controller = make_controller(controller_config, c1)
     strategy, phi1_mode = ((controller_config.strategy, controller_config.phi1_mode)

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from drivers.base import CapturedFrame, DriverError, FrameGrabber
 from firmware_py.core.angles import wrap_array
 from firmware_py.vision.camera_model import CameraConfig, CameraModel
 from hil_sim.config import RenderConfig, SceneConfig
@@ -413,7 +414,7 @@ class Renderer:
         return RenderedImage(out, (x, z, phi), gain, offset)
 
 
-class RenderedCamera:
+class RenderedCamera(FrameGrabber):
     """A frame grabber that renders the current true pose (for `tt1d hil --camera rendered`).
 
     pose_fn: () -> (x, z, phi) (m, m, rad) of the simulated robot, or None while it is not
@@ -435,10 +436,7 @@ class RenderedCamera:
         self._next = -math.inf
         self._seq = 0
 
-    def grab(self):
-        from drivers.base import DriverError
-        from drivers.camera import CapturedFrame
-
+    def grab(self) -> CapturedFrame | None:
         now = float(self.clock())
         if now < self._next:
             return None

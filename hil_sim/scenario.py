@@ -1,7 +1,8 @@
 """HIL scenarios: what `tt1d hil` simulates (the scene, the sensor, the start pose, the
 transport, the time scale) and which faults it injects.
 
-A `Scenario` is read from YAML (`load_scenario`, ``tt1d hil --scenario FILE``; files in
+A `Scenario` is read from YAML (`load_scenario`, ``tt1d hil --scenario FILE``, or a
+bundled one by name, ``--scenario room``: package data ``scenarios/``, the source tree's
 ``config/scenarios/``) or built from defaults, then overridden by command-line flags
 (`Scenario.with_overrides`). Units: m, s, deg where named (the start heading), Hz.
 
@@ -46,7 +47,7 @@ SCENARIO_DIR = data_file("scenarios")
 #: time per frame inside the controller's loop cycle (docs/hil.md), i.e. up to
 #: 0.4 simulated s at scale 2 against the base's 0.5 s command watchdog.
 RENDERED_MAX_TIME_SCALE = 2.0
-#: Success tolerances of the issue (3 cm, 1 deg).
+#: Default success tolerances of a HIL run (3 cm, 1 deg).
 POSITION_TOLERANCE_M = 0.03
 HEADING_TOLERANCE_DEG = 1.0
 
@@ -108,7 +109,7 @@ class Scenario(BaseModel):
                        MAVProxy.mavproxy``).
     controller_config: tt1d YAML of the controller side (None: the bundled
                        config/hil-<transport>.yaml); relative to the scenario file.
-    position_tolerance, heading_tolerance: success, m and deg (the issue: 3 cm, 1 deg).
+    position_tolerance, heading_tolerance: success, m and deg (default 3 cm, 1 deg).
     settle_time:       simulated s between the end of the run and reading the final truth.
     max_wall_time:     wall s; the harness e-stops the run after this long.
     inject:            fault injection (`Injection`).

@@ -10,12 +10,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# Simulator code that reading a configuration must never load; hil_sim's section
-# schemas (world, sensor, plant, render_config) are light and allowed.
-SIMULATOR_CODE = ("hil_sim.render", "hil_sim.offline", "hil_sim.can_node",
-                  "hil_sim.mavlink_vehicle", "hil_sim.socketcand_server", "hil_sim.scenario",
-                  "hil_sim.odrive_axis", "hil_sim.truth_udp")
-HEAVY = ("cv2", "matplotlib")
+HEAVY = ("cv2", "matplotlib", "can", "cantools", "pymavlink")
 
 
 def _modules_after(code: str) -> set[str]:
@@ -29,31 +24,61 @@ def _loaded(modules: set[str], names) -> list[str]:
     return sorted(m for m in modules if any(m == n or m.startswith(n + ".") for n in names))
 
 
-def test_runtime_and_core_load_no_simulator_opencv_or_matplotlib():
+def test_runtime_and_core_load_no_driver_simulator_or_heavy_library():
     mods = _modules_after("import firmware_py.runtime.loop, firmware_py.runtime.supervisor, "
                           "firmware_py.runtime.records, firmware_py.core.estimator, "
                           "firmware_py.core.control")
-    assert _loaded(mods, ("hil_sim", "drivers.odrive_can", "drivers.mavlink_rover",
-                          "drivers.camera") + HEAVY) == []
+    assert _loaded(mods, ("hil_sim", "firmware_py.vision", "firmware_py.app") + HEAVY) == []
+    assert _loaded(mods, ("drivers",)) == ["drivers", "drivers.base"]
 
 
-def test_reading_a_field_configuration_loads_no_simulator_code_opencv_or_matplotlib():
+def test_reading_a_configuration_loads_only_section_schemas():
+    """`import firmware_py.app.config` and loading the field and embedded configurations
+    load no simulator code, protocol library, OpenCV or matplotlib: of `hil_sim` and
+    `drivers` only their light section modules (and the driver interfaces)."""
     mods = _modules_after("from firmware_py.app.config import load_config\n"
                           f"load_config({str(ROOT / 'config' / 'field-can.yaml')!r})\n"
+                          f"load_config({str(ROOT / 'config' / 'field-mavlink.yaml')!r})\n"
                           "load_config(None)")
-    assert _loaded(mods, SIMULATOR_CODE + HEAVY) == []
-    assert "firmware_py.app.wiring" not in mods
+    assert _loaded(mods, HEAVY) == []
+    assert _loaded(mods, ("hil_sim",)) == ["hil_sim", "hil_sim.config"]
+    assert _loaded(mods, ("drivers",)) == ["drivers", "drivers.base", "drivers.config"]
+    assert _loaded(mods, ("firmware_py.vision",)) == [
+        "firmware_py.vision", "firmware_py.vision.camera_model", "firmware_py.vision.config"]
 
 
-def test_no_module_finds_data_relative_to_its_source_file():
+def test_tt1d_run_loads_no_renderer_opencv_matplotlib_or_other_command():
+    mods = _modules_after("from firmware_py.app.cli import build_parser\n"
+                          "build_parser(['run'])")
+    assert _loaded(mods, ("cv2", "matplotlib", "hil_sim.render", "firmware_py.app.rendered",
+                          "firmware_py.app.hil", "firmware_py.app.simulate",
+                          "firmware_py.vision.frontend")) == []
+
+
+def test_every_command_registers_its_own_name():
+    from firmware_py.app.cli import COMMANDS, build_parser
+
+    for name in COMMANDS:
+        subparsers = build_parser([name])._subparsers._group_actions[0]
+        assert list(subparsers.choices) == [name]
+
+
+def test_no_module_finds_files_relative_to_its_source():
     """Bundled data is read with importlib.resources (`firmware_py.data.data_file`)."""
-    offenders = []
-    for pkg in ("firmware_py", "drivers", "hil_sim"):
-        for path in (ROOT / pkg).rglob("*.py"):
-            text = path.read_text(encoding="utf-8")
-            if "__file__" in text and "config" in text:
-                offenders.append(str(path.relative_to(ROOT)))
+    offenders = [str(p.relative_to(ROOT)) for pkg in ("firmware_py", "drivers", "hil_sim")
+                 for p in (ROOT / pkg).rglob("*.py") if "__file__" in p.read_text("utf-8")]
     assert offenders == []
+
+
+def test_the_suite_runs_the_code_of_this_checkout():
+    """The installed package (editable) is this checkout, data included."""
+    import drivers
+    import firmware_py
+    import firmware_py.data
+    import hil_sim
+
+    for module in (firmware_py, firmware_py.data, drivers, hil_sim):
+        assert Path(module.__file__).resolve().is_relative_to(ROOT), module.__file__
 
 
 def test_bundled_data_is_package_data():

@@ -7,10 +7,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from test_loop_support import FakeEstimator, Rig, ScriptedController
+from test_loop_support import FakeEstimator, QueueBearingSource, Rig, ScriptedController
 
 from drivers.base import NOTIFY_SEVERITY_ERROR, BaseDriver, BaseFeedback, BearingSource
-from drivers.fakes import QueueBearingSource
 from firmware_py.core.control import ControllerConfig, ControlOutput, HomingController
 from firmware_py.core.estimator import MetricEstimator, OnlineEstimator
 from firmware_py.core.tensor import TensorEstimate, metric_tensor

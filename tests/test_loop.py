@@ -7,9 +7,9 @@ import math
 
 import numpy as np
 import pytest
-from test_loop_support import Rig, ScriptedController, frame
+from test_loop_support import QueueBearingSource, Rig, ScriptedController, frame
 
-from drivers.fakes import FakeBase, QueueBearingSource, SensorBearingSource
+from drivers.fakes import FakeBase, SensorBearingSource
 from firmware_py.core.clock import MonotonicClock, ScaledClock, SimClock
 from firmware_py.runtime.loop import FirmwareLoop, LoopConfig, TimingStats
 from firmware_py.runtime.phases import Phase, PhaseError, PhaseMachine, controller_phase
@@ -37,7 +37,7 @@ def test_every_phase_transition_of_a_run_is_logged_with_its_cause(tmp_path):
     assert summary["result"] == "done" and summary["final_phase"] == "done"
     assert [t["to"] for t in summary["transitions"]][-1] == "done"
     # done: zero sent and the base stopped
-    assert rig.base.last_command[1:] == (0.0, 0.0) and rig.base.stops == 1
+    assert rig.base.commands[-1][1:] == (0.0, 0.0) and rig.base.stops == 1
 
 
 def test_paper_strategy_skips_align_and_bootstrap():
@@ -51,7 +51,7 @@ def test_controller_going_back_a_phase_is_a_fault():
     rig = Rig(ScriptedController([(0.0, "position"), (0.5, "bootstrap")]))
     res = rig.until(Phase.FAULT)
     assert "not allowed" in rig.supervisor.fault
-    assert res.command.v == 0.0 and rig.base.last_command[1:] == (0.0, 0.0)
+    assert res.command.v == 0.0 and rig.base.commands[-1][1:] == (0.0, 0.0)
 
 
 def test_unknown_controller_phase_is_a_fault():
@@ -123,7 +123,7 @@ def test_arming_timeout_is_a_fault_with_zero_sent():
               supervisor=SupervisorConfig(arm_timeout=1.0))
     res = rig.until(Phase.FAULT, max_cycles=30)
     assert "arm_timeout" in rig.supervisor.fault
-    assert res.sent and rig.base.last_command[1:] == (0.0, 0.0) and rig.base.stops == 1
+    assert res.sent and rig.base.commands[-1][1:] == (0.0, 0.0) and rig.base.stops == 1
 
 
 def test_loop_takes_the_newest_frame_and_estimates_once_per_new_frame():
@@ -158,7 +158,7 @@ def test_estimator_exception_means_no_estimate_then_hold():
     rig.estimator.fail = ValueError("singular")
     res = rig.until(Phase.HOLD, max_cycles=30)
     assert "no estimate" in rig.loop.phases.history[-1].cause
-    assert res.command.v == 0.0 and rig.base.last_command[1:] == (0.0, 0.0)
+    assert res.command.v == 0.0 and rig.base.commands[-1][1:] == (0.0, 0.0)
 
 
 def test_bootstrap_timeout_from_the_controller_is_a_fault():

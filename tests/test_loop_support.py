@@ -4,10 +4,12 @@ estimator, frames, and a rig that steps a `FirmwareLoop` on a `SimClock`."""
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 
-from drivers.fakes import FakeBase, QueueBearingSource
+from drivers.base import BearingSource
+from drivers.fakes import FakeBase
 from firmware_py.core.clock import SimClock
 from firmware_py.core.control import ControlOutput
 from firmware_py.core.frames import BearingFrame
@@ -17,6 +19,32 @@ from firmware_py.runtime.loop import FirmwareLoop, LoopConfig
 from firmware_py.runtime.supervisor import Supervisor, SupervisorConfig
 
 N_FEATURES = 20
+
+
+class QueueBearingSource(BearingSource):
+    """Frames pushed with `push` (thread-safe); `poll` returns the newest, drops older."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._newest: BearingFrame | object | None = None
+        self.dropped = 0
+        self.closed = False
+
+    def push(self, frame) -> None:
+        """Queue a frame (anything: the loop must cope with garbage too)."""
+        with self._lock:
+            if self._newest is not None:
+                self.dropped += 1
+            self._newest = frame
+
+    def poll(self):
+        with self._lock:
+            frame, self._newest = self._newest, None
+        return frame
+
+    def close(self) -> None:
+        self.closed = True
+
 
 
 def frame(stamp: float, n: int = N_FEATURES, seq: int = 0, offset: float = 0.0) -> BearingFrame:

@@ -60,11 +60,13 @@ def test_installed_wheel_runs_outside_the_checkout(wheel, tmp_path):
     work.mkdir()
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     env["PATH"] = f"{venv / 'bin'}{os.pathsep}{env.get('PATH', '')}"
-    where = subprocess.run([str(py), "-c", "import firmware_py, drivers, hil_sim; "
-                            "print(firmware_py.__file__, drivers.__file__, hil_sim.__file__)"],
+    where = subprocess.run([str(py), "-c", "import firmware_py, firmware_py.data, drivers, "
+                            "hil_sim; print(firmware_py.__file__, firmware_py.data.__file__, "
+                            "drivers.__file__, hil_sim.__file__)"],
                            cwd=work, env=env, capture_output=True, text=True, timeout=60,
                            check=True)
-    assert str(ROOT) not in where.stdout and str(venv) in where.stdout, where.stdout
+    paths = where.stdout.split()
+    assert len(paths) == 4 and all(p.startswith(str(venv)) for p in paths), where.stdout
     tt1d = str(venv / "bin" / "tt1d")
     check = subprocess.run([tt1d, "check-config"], cwd=work, env=env, capture_output=True,
                            text=True, timeout=120)

@@ -10,8 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from drivers.base import DriverError
-from drivers.camera import CameraCapture, CapturedFrame
+from drivers.base import CapturedFrame, DriverError, FrameGrabber
+from drivers.camera import CameraCapture
 from drivers.config import CaptureConfig
 from firmware_py.app.config import load_config
 from firmware_py.app.rendered import build_rendered_loop
@@ -38,7 +38,7 @@ def test_images_feed_the_loop(cfg):
     assert np.all(np.isfinite(cmds)) and np.any(np.abs(cmds) > 0)
 
 
-class _Scripted:
+class _Scripted(FrameGrabber):
     """Frames from a renderer for `good` grabs, then a failure mode."""
 
     def __init__(self, clock, mode, good=0, hil_holder=None):

@@ -24,14 +24,14 @@ FULL = [(0.0, "bootstrap"), (1.0, "align"), (2.0, "position"), (3.0, "orientatio
 def running_rig(**kw) -> Rig:
     rig = Rig(ScriptedController(FULL), **kw)
     rig.until(Phase.POSITION)
-    assert rig.base.last_command[1:] != (0.0, 0.0)   # moving before the trigger
+    assert rig.base.commands[-1][1:] != (0.0, 0.0)   # moving before the trigger
     return rig
 
 
 def assert_zero_now(rig: Rig, res) -> None:
     """The cycle `res` sent a zero command to the base at its own time."""
     assert res.sent and res.command.v == 0.0 and res.command.w == 0.0
-    assert rig.base.last_command == (res.t, 0.0, 0.0)
+    assert rig.base.commands[-1] == (res.t, 0.0, 0.0)
 
 
 # --------------------------------------------------------------------------- triggers
@@ -149,7 +149,7 @@ def test_software_estop_and_stop_request():
     assert rig.loop.finished
     result = rig.loop.finish()
     assert result.result == "stopped" and result.exit_code == 0
-    assert rig.base.stops == 1 and rig.base.last_command[1:] == (0.0, 0.0)
+    assert rig.base.stops == 1 and rig.base.commands[-1][1:] == (0.0, 0.0)
 
 
 def test_controller_exception_is_contained_zero_and_fault():
@@ -167,7 +167,7 @@ def test_controller_exception_inside_run_does_not_propagate():
     rig.auto_frames()
     result = rig.loop.run(max_cycles=100)
     assert result.result == "fault" and "boom" in result.fault
-    assert rig.base.last_command[1:] == (0.0, 0.0)
+    assert rig.base.commands[-1][1:] == (0.0, 0.0)
 
 
 def test_internal_error_in_a_cycle_sends_zero_and_ends_with_error():
@@ -178,7 +178,7 @@ def test_internal_error_in_a_cycle_sends_zero_and_ends_with_error():
     result = rig.loop.run(max_cycles=5)
     assert result.result == "error" and result.exit_code == 1
     assert "internal error" in result.fault
-    assert rig.base.last_command[1:] == (0.0, 0.0) and rig.base.stops >= 1
+    assert rig.base.commands[-1][1:] == (0.0, 0.0) and rig.base.stops >= 1
 
 
 @pytest.mark.parametrize("method", ["send_velocity", "poll"])

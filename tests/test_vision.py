@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from drivers.base import DriverError
-from drivers.camera import CapturedFrame
+from drivers.base import CapturedFrame, DriverError, FrameGrabber
 from firmware_py.core.angles import wrap_array
 from firmware_py.core.frames import BearingFrame
 from firmware_py.core.tensor import bearings_of_points
@@ -376,7 +375,7 @@ def test_teach_rejects_unstable_or_bad_frames(scene):
 # ----------------------------------------------------------------------------- source
 
 
-class _Grabber:
+class _Grabber(FrameGrabber):
     def __init__(self, items):
         self.items = list(items)
         self.closed = False

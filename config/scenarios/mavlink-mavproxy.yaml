@@ -1,7 +1,7 @@
 # The room-scale homing through a real ground-station stack: the simulated ArduPilot Rover
 # talks to MAVProxy (--master udpin), MAVProxy forwards to the controller (--out udpout).
 # Needs MAVProxy (.ci/run installs it with --no-deps).
-#     tt1d hil --scenario config/scenarios/mavlink-mavproxy.yaml
+#     tt1d hil --scenario mavlink-mavproxy
 name: mavlink-mavproxy
 transport: mavlink
 mavproxy: true

@@ -1,5 +1,5 @@
 # The room-scale scene through a simulated ArduPilot Rover (GUIDED, MAVLink 2).
-#     tt1d hil --scenario config/scenarios/room-mavlink.yaml
+#     tt1d hil --scenario room-mavlink
 name: room-mavlink
 transport: mavlink
 initial: [-0.55, -1.35, -35.0]

@@ -1,6 +1,6 @@
 # The embedded default of `tt1d hil` (the same values as hil_sim.scenario.Scenario()):
 # a room-scale scene, about 1.5 m from the target, Pioneer-class base over CAN.
-#     tt1d hil --scenario config/scenarios/room.yaml
+#     tt1d hil --scenario room
 # Units: m, s, deg where named. Every key is optional (hil_sim/scenario.py).
 name: room
 transport: can                   # can | mavlink

@@ -194,7 +194,7 @@ def cross_check(cfg: Tt1dConfig) -> list[str]:
     """Consistency between sections (each problem names the keys involved)."""
     problems = []
     sim = cfg.transport.kind == "sim"
-    hil = bool(getattr(cfg.transport, "hil", False))
+    hil = not sim and cfg.transport.hil
     if cfg.loop.time_scale != 1.0 and not (sim or hil):
         problems.append(f"loop.time_scale: only the sim transport can run faster or slower "
                         f"than real time (got {cfg.loop.time_scale:g} with transport.kind "

@@ -3,7 +3,7 @@
 The four initial poses of section V, the paper's gains, the `paper` strategy, the metric
 tensor, with phi1 known and with phi1 fixed to 0 in the controller. Prints our final
 x, z (cm) and phi (deg) next to Table I's. Exit code 0 when every run is done and within
-the issue's acceptance (|x|, |z| <= 2 cm, |phi| <= 0.5 deg), 1 otherwise, 2 bad usage.
+the acceptance tolerances (|x|, |z| <= 2 cm, |phi| <= 0.5 deg), 1 otherwise, 2 bad usage.
 """
 
 from __future__ import annotations

@@ -29,26 +29,23 @@ from pydantic import BaseModel
 
 from drivers.base import DriverError
 from drivers.camera import CameraCapture
+from firmware_py.app.config import load_config
+from firmware_py.app.usage import UsageError
+from firmware_py.core.schema import ConfigError
 from firmware_py.vision.camera_model import CameraModel
 from firmware_py.vision.frontend import BadImageError, Frontend, VisionError
-
-
-class TeachConfigError(ValueError):
-    """The vision sections of the configuration are unusable (exit code 2)."""
+from hil_sim.cli_args import count, fraction, positive
 
 
 def read_sections(path: str | Path | None) -> dict[str, BaseModel]:
     """The vision sections of a validated configuration (`firmware_py.app.config.load_config`;
-    without a path, the embedded default configuration)."""
-    from firmware_py.app.config import load_config
-    from firmware_py.core.schema import ConfigError
-
+    without a path, the embedded default configuration); UsageError when unusable."""
     try:
         cfg = load_config(path)
     except ConfigError as exc:
-        raise TeachConfigError(str(exc)) from None
-    return {name: getattr(cfg, name) for name in ("camera", "vision", "capture", "render",
-                                                  "scene")}
+        raise UsageError(str(exc)) from None
+    return {"camera": cfg.camera, "vision": cfg.vision, "capture": cfg.capture,
+            "render": cfg.render, "scene": cfg.scene}
 
 
 def grab_frames(grab, n: int, timeout: float, sleep=time.sleep, clock=time.monotonic):
@@ -72,7 +69,7 @@ def teach(sections: dict, *, frames: int = 8, rendered: bool = False,
     camera = CameraModel(sections["camera"])
     front = Frontend(camera, None, sections["vision"])
     if rendered:
-        from hil_sim.render import Renderer, TexturedWorld
+        from hil_sim.render import Renderer, TexturedWorld  # the simulator: rendered only
 
         renderer = Renderer(TexturedWorld.from_scene(sections["scene"],
                                                     sections["render"].texture_resolution),
@@ -92,7 +89,7 @@ def _cmd(args: argparse.Namespace) -> int:
         sections = read_sections(args.config)
         if args.source is not None:
             sections["capture"] = sections["capture"].model_copy(update={"source": args.source})
-    except TeachConfigError as exc:
+    except UsageError as exc:
         print(f"tt1d teach: {exc}", file=sys.stderr)
         return 2
     try:
@@ -114,51 +111,21 @@ def _source(text: str):
     return int(text) if text.strip().isdigit() else text
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
-
-
-def _fraction(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not 0.0 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
-    return v
-
-
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return v
-
-
 def register(subparsers) -> None:
     p = subparsers.add_parser("teach", help="teach the target view by showing",
                               description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", help="YAML file (camera, vision, capture, render, scene)")
     p.add_argument("--out", required=True, help="target view file to write (.npz)")
-    p.add_argument("--frames", type=_positive_int, default=8, help="frames to grab (8)")
+    p.add_argument("--frames", type=count, default=8, help="frames to grab (8)")
     p.add_argument("--source", type=_source, default=None,
                    help="override capture.source (device index, file, URL, directory)")
     p.add_argument("--camera", choices=("capture", "rendered"), default="capture",
                    help="real capture (default) or the simulator's rendered camera")
     p.add_argument("--seed", type=int, default=0, help="sensor noise seed (rendered)")
-    p.add_argument("--min-fraction", type=_fraction, default=0.6,
+    p.add_argument("--min-fraction", type=fraction, default=0.6,
                    help="a feature must be matched in this fraction of the frames (0.6)")
-    p.add_argument("--max-jitter", type=_positive, default=1.0,
+    p.add_argument("--max-jitter", type=positive, default=1.0,
                    help="largest RMS position jitter of a kept feature, px (1.0)")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=_cmd)

@@ -97,9 +97,9 @@ class ControllerConfig(BaseModel):
     """w = -align_gain * target bearing, 1/s."""
     align_tolerance_deg: float = Field(0.02, gt=0.0)
     """Align ends when |target bearing| < this, deg, or when the bearing changes sign
-    between two cycles (estimates from bearings jitter by 0.1-0.5 deg: without the sign
-    test a HIL run once sat out the whole align_timeout). The position law removes what is
-    left (its outputs are the target's position)."""
+    between two cycles (estimates from bearings jitter by 0.1-0.5 deg, more than the
+    tolerance). The position law removes what is left (its outputs are the target's
+    position)."""
     align_timeout: float = Field(60.0, gt=0.0)
     """Align gives up (proceeds to position) after this long, s."""
     heading_rate_max: float = Field(0.4, gt=0.0)

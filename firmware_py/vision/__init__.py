@@ -3,7 +3,7 @@
 * `camera_model`: calibration (`CameraConfig`) and pixel -> bearing (`CameraModel`);
 * `frontend`:     features, matching against the target and initial views, optional
                   Lucas-Kanade tracking (`Frontend`, `VisionBearingSource`), configured
-                  by `frontend_config.FrontendConfig`;
+                  by `config.FrontendConfig`;
 * `target_view`:  the taught target view and its versioned file format (`TargetView`).
 
 Capture lives in `drivers.camera`, the rendered camera of the simulator in

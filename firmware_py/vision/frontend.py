@@ -31,12 +31,11 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import cv2
 import numpy as np
 
-from drivers.base import BearingSource, DriverError
+from drivers.base import BearingSource, DriverError, FrameGrabber
 from firmware_py.core.frames import BearingFrame
 from firmware_py.vision.camera_model import CameraModel
 from firmware_py.vision.config import FrontendConfig
@@ -522,14 +521,6 @@ def _empty_features(detector: str) -> FeatureSet:
     return FeatureSet(np.zeros((0, 2)), d, np.zeros(0, np.int32), z, z, z)
 
 
-class FrameGrabber(Protocol):
-    """Anything that hands over the newest captured frame (image, stamp, seq) or None."""
-
-    def grab(self): ...
-
-    def close(self) -> None: ...
-
-
 class VisionBearingSource(BearingSource):
     """A `BearingSource` made of a frame grabber (camera, video, rendered) and a front end.
 
@@ -588,16 +579,14 @@ class VisionBearingSource(BearingSource):
             return None
         if captured is None:
             return None
-        stamp = float(getattr(captured, "stamp", math.nan))
+        stamp = float(captured.stamp)
         if not math.isfinite(stamp):
             self._set("bad_image", "captured frame has no finite stamp")
             return None
-        res = self.frontend.process(captured.image, stamp, int(getattr(captured, "seq", 0)))
+        res = self.frontend.process(captured.image, stamp, int(captured.seq))
         self.last_result = res
         self._set(res.status, res.reason)
         return res.frame
 
     def close(self) -> None:
-        close = getattr(self.grabber, "close", None)
-        if close is not None:
-            close()
+        self.grabber.close()
