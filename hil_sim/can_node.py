@@ -15,11 +15,12 @@ bearing frames of a seeded landmark world over UDP (`drivers.bearing_udp`) at
 ``bearing_rate``, records the bus with python-can's own writers (``--record-can
 FILE.log|.asc|.blf``), writes ground truth (``--truth-log FILE.csv``), the receive times
 of every Set_Input_Vel (``--cmd-log FILE.csv``) and a final JSON summary (``--stats
-FILE``). Its stdout is the event protocol of `hil_sim.events`: ``ready`` (with the bus
-port) once it is on the bus, ``status`` (ground truth) at ``--status-rate`` Hz, ``exit``
-(the final summary). Time runs ``node.time_scale`` times faster than the wall
-(`firmware_py.core.clock.ScaledClock`); ``--duration`` and every period and rate are
-simulated. SIGTERM/SIGINT: clean exit; SIGUSR1: heartbeats off/on (to test the
+FILE``, the fields of the ``exit`` event). Its stdout is the event protocol of
+`hil_sim.events`: ``ready`` (with the bus port) once it is on the bus, ``status`` (ground
+truth: `BaseNode.status`) at ``--status-rate`` Hz, ``exit`` (the same fields, the counters
+and the server's statistics). Time runs ``node.time_scale`` times faster than the wall
+(`firmware_py.core.clock.ScaledClock`, counting from 0); ``--duration`` and every period
+and rate are simulated. SIGTERM/SIGINT: clean exit; SIGUSR1: heartbeats off/on (to test the
 controller's heartbeat timeout).
 """
 
@@ -48,12 +49,15 @@ from drivers.odrive_can import make_bus
 from firmware_py.core.clock import MAX_TIME_SCALE, ScaledClock, TimeScale
 from firmware_py.core.kinematics import body_velocity
 from firmware_py.core.robot import RobotConfig
+from firmware_py.vision.target_view import save_target_view
 from hil_sim.cli_args import loopback_address, parse_pose, positive
 from hil_sim.config import PlantConfig, SensorConfig, WorldConfig
-from hil_sim.events import emit
+from hil_sim.events import emit, truth_fields
 from hil_sim.odrive_axis import AxisConfig, OdriveAxis
 from hil_sim.plant import Unicycle
 from hil_sim.sensor import BearingSensor
+from hil_sim.socketcand_server import SocketcandServer
+from hil_sim.truth_udp import TruthPoseSender
 from hil_sim.world import LandmarkWorld
 
 
@@ -207,10 +211,20 @@ class BaseNode:
             self.counters["tx_encoder"] += 1
 
     def snapshot(self) -> dict:
-        """Ground truth now: pose, body velocity, axis states."""
+        """Ground truth now, flat (a row of the ``--truth-log`` CSV): t, x, z, phi, body
+        velocity, wheel velocities, axis states and errors."""
         x, z, phi = self.plant.pose
+        return {"t": self.t, "x": x, "z": z, "phi": phi, **self._axes_truth()}
+
+    def status(self) -> dict:
+        """Ground truth now as the ``status`` / ``exit`` event fields: ``t``, ``pose``
+        [x, z, phi] (`hil_sim.events.truth_fields`), body velocity, wheel velocities,
+        axis states and errors."""
+        return {**truth_fields(self.t, self.plant.pose), **self._axes_truth()}
+
+    def _axes_truth(self) -> dict:
         left, right = (self.axes[n] for n in self.node_ids)
-        return {"t": self.t, "x": x, "z": z, "phi": phi, "v": self.body[0], "w": self.body[1],
+        return {"v": self.body[0], "w": self.body[1],
                 "left_vel": left.vel, "right_vel": right.vel,
                 "left_state": int(left.state), "right_state": int(right.state),
                 "left_error": left.error, "right_error": right.error}
@@ -247,7 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record-can", type=Path, help=".log/.asc/.blf (python-can writers)")
     p.add_argument("--truth-log", type=Path, help="ground truth CSV")
     p.add_argument("--cmd-log", type=Path, help="CSV of Set_Input_Vel receive times")
-    p.add_argument("--stats", type=Path, help="final JSON summary")
+    p.add_argument("--stats", type=Path, help="final JSON summary (the exit event's fields)")
     p.add_argument("--duration", type=positive, help="exit after this many simulated seconds")
     p.add_argument("--status-rate", type=float, default=0.0,
                    help="print 'status' events (ground truth) at this many Hz (simulated; "
@@ -324,7 +338,6 @@ def main(argv: list[str] | None = None) -> int:
         server = None
         can_cfg = cfg.can
         if serving:
-            from hil_sim.socketcand_server import SocketcandServer
             port = 0 if args.port == 0 else cfg.can.port
             server = SocketcandServer(cfg.can.host, port)
             try:
@@ -365,7 +378,6 @@ def _serve(args: argparse.Namespace, cfg: NodeFileConfig, can_cfg: CanTransportC
     world = LandmarkWorld.random(world_rng, cfg.world, path=[(x0, z0), (0.0, 0.0)])
     sensor = BearingSensor(world, cfg.sensor, rng=sensor_rng)
     if args.target_view is not None:
-        from firmware_py.vision.target_view import save_target_view
         save_target_view(args.target_view, sensor.measure((0.0, 0.0, 0.0), outliers=False))
     sender = None
     if ncfg.bearing_port is not None and ncfg.bearing_rate > 0:
@@ -373,8 +385,6 @@ def _serve(args: argparse.Namespace, cfg: NodeFileConfig, can_cfg: CanTransportC
         stack.callback(sender.close)
     truth_out = None
     if args.truth_udp:
-        from hil_sim.truth_udp import TruthPoseSender
-
         truth_out = TruthPoseSender(*args.truth_udp)
         stack.callback(truth_out.close)
     record = _Recorder(args.record_can)
@@ -420,7 +430,7 @@ def _serve(args: argparse.Namespace, cfg: NodeFileConfig, can_cfg: CanTransportC
             if now > duration:
                 break
             wait = min(node._next_enc, node._next_hb, next_bearing) - now
-            msg = bus.recv(timeout=max(0.0, min(wait / ncfg.time_scale, 0.01)))
+            msg = bus.recv(timeout=min(clock.wall_seconds(max(0.0, wait)), 0.01))
             rx_wall = time.time()
             now = clock.now()
             send(node.advance(now))
@@ -442,7 +452,7 @@ def _serve(args: argparse.Namespace, cfg: NodeFileConfig, can_cfg: CanTransportC
                 truth_out.send(now, node.plant.pose)
             if now >= next_status:
                 next_status = now + status_period
-                emit("status", **node.snapshot())
+                emit("status", **node.status())
             if truth and now >= next_truth:
                 next_truth = max(next_truth + ncfg.truth_period, now)
                 truth.writerow(list(node.snapshot().values()))
@@ -450,7 +460,7 @@ def _serve(args: argparse.Namespace, cfg: NodeFileConfig, can_cfg: CanTransportC
         _fail(f"bus lost: {type(exc).__name__}: {exc}")
         exit_code = 1
     finally:
-        stats = {"counters": dict(node.counters), "truth": node.snapshot(),
+        stats = {**node.status(), "counters": dict(node.counters),
                  "server": dict(server.stats) if server else None}
         emit("exit", **stats)
         if args.stats:

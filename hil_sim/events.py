@@ -5,19 +5,22 @@ Both processes print:
 
 * ``ready``: once, when the simulator serves its link (CAN: ``port``, ``interface``,
   ``channel``, ``landmarks``; MAVLink: ``connection``; both: ``time_scale``);
-* ``status``: ground truth at ``--status-rate`` Hz (simulated); CAN: the node snapshot
-  (``t``, ``x``, ``z``, ``phi``, body and wheel velocities, axis states), MAVLink: ``t``,
-  ``pose`` [x, z, phi], ``mode``, ``armed``, ...;
-* ``exit``: once, the final report as the process ends (CAN: ``truth`` = the node
-  snapshot, ``counters``, ``server``; MAVLink: the status fields and the counters);
+* ``status``: ground truth at ``--status-rate`` Hz (simulated);
+* ``exit``: once, the final report as the process ends;
 * ``bad_config`` (exit code 2) or ``fault`` (``error``: one line).
 
-The vehicle adds ``ack`` and ``statustext``. Units: m, rad, simulated s.
+``status`` and ``exit`` share one shape (`truth_fields`, read back by `event_pose`):
+``t`` (simulated s) and ``pose`` [x, z, phi] (m, m, rad), flat, plus the fields of the
+transport: CAN: body and wheel velocities, axis states and errors (``exit`` also
+``counters``, ``server``); MAVLink: ``mode``, ``armed``, velocities, targets (``exit``
+also the vehicle's counters). The vehicle adds ``ack`` and ``statustext``. Units: m, rad,
+simulated s.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import sys
 
 
@@ -41,3 +44,20 @@ def parse_event(line: str) -> dict | None:
     if not isinstance(data, dict) or not isinstance(data.get("event"), str):
         return None
     return data
+
+
+def truth_fields(t: float, pose) -> dict:
+    """The fields every ``status`` and ``exit`` event starts with: ``t`` (simulated s)
+    and ``pose`` [x m, z m, phi rad]."""
+    x, z, phi = pose
+    return {"t": float(t), "pose": [float(x), float(z), float(phi)]}
+
+
+def event_pose(event) -> tuple[float, float, float] | None:
+    """(x m, z m, phi rad) of a ``status`` or ``exit`` event (its ``pose``), None when
+    it has none or it is malformed or not finite."""
+    try:
+        pose = tuple(float(v) for v in event["pose"])
+    except (KeyError, TypeError, ValueError, OverflowError):
+        return None
+    return pose if len(pose) == 3 and all(math.isfinite(v) for v in pose) else None

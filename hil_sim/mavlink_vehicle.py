@@ -26,15 +26,20 @@ north = z, east = x, yaw = -phi (drivers.mavlink_protocol.pose_to_ned).
 
 from __future__ import annotations
 
+import argparse
+import contextlib
 import math
 import select
 import signal
 import sys
 import time
+from dataclasses import dataclass
 from typing import Callable
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from drivers.bearing_udp import BearingUdpSender
 from drivers.config import MavlinkTransportConfig
 from drivers.mavlink_protocol import (
     ROVER_MODE_NAMES,
@@ -46,10 +51,15 @@ from drivers.mavlink_protocol import (
 )
 from drivers.mavlink_tlog import TlogWriter
 from firmware_py.core.clock import MAX_TIME_SCALE, ScaledClock, check_time_scale
+from firmware_py.vision.target_view import save_target_view
 from hil_sim.cli_args import loopback_address, positive
-from hil_sim.config import PlantConfig
-from hil_sim.events import emit
+from hil_sim.config import PAPER_SCENE, PlantConfig, SensorConfig
+from hil_sim.events import emit, truth_fields
 from hil_sim.plant import Unicycle
+from hil_sim.scenario import Scenario, load_scenario
+from hil_sim.sensor import BearingSensor
+from hil_sim.truth_udp import TruthPoseSender
+from hil_sim.world import LandmarkWorld
 
 mavlink = ensure_mavlink2()
 from pymavlink import mavutil  # noqa: E402
@@ -270,9 +280,10 @@ class RoverModel:
         return north, east, v * math.cos(yaw), v * math.sin(yaw)
 
     def status(self) -> dict:
-        x, z, phi = self.plant.pose
-        return {"t": self.t, "mode": mode_name(self.mode), "armed": self.armed,
-                "pose": [x, z, phi], "v": self.plant.v, "w": self.plant.w,
+        """The ``status`` / ``exit`` event fields: ``t``, ``pose`` [x, z, phi]
+        (`hil_sim.events.truth_fields`), mode, armed, velocities, targets."""
+        return {**truth_fields(self.t, self.plant.pose), "mode": mode_name(self.mode),
+                "armed": self.armed, "v": self.plant.v, "w": self.plant.w,
                 "guided_active": self.guided_active,
                 "targets_accepted": self.targets_accepted,
                 "targets_ignored": self.targets_ignored}
@@ -281,30 +292,36 @@ class RoverModel:
 class MavlinkVehicle:
     """The MAVLink endpoint around a `RoverModel`.
 
-    clock():        monotonic time, s (model time and stream scheduling).
+    clock:          the vehicle's time (model time, stream schedule): a `ScaledClock`,
+                    whose `ScaledClock.wall_seconds` converts the waits of `run` (default:
+                    scale 1 on the system monotonic clock, `process_clock`); in-process
+                    tests may give a function of a fake time, s, instead (they drive
+                    `spin_once` themselves; `run` would wait as at scale 1).
     wall_clock():   s since the epoch (tlog stamps).
     events(dict):   called for each notable event (acks, statustext, ignored messages).
     sensor, bearing_out: a `hil_sim.sensor.BearingSensor` and an object with
                     `send(frame, age)` (`drivers.bearing_udp.BearingUdpSender`): bearing
                     frames of the true pose at `bearing_rate` Hz.
-    time_scale:     clock seconds per wall second (a scaled `clock`, `check_time_scale`);
-                    `run` converts its waits with it.
     truth_out:      simulator only: an object with `send(t, pose)`
                     (`hil_sim.truth_udp.TruthPoseSender`) getting the true pose at
                     `truth_rate` Hz (the rendered camera of `tt1d hil --camera rendered`).
     """
 
     def __init__(self, config: MavlinkVehicleConfig | None = None, *,
-                 clock: Callable[[], float] = time.monotonic,
+                 clock: ScaledClock | Callable[[], float] | None = None,
                  wall_clock: Callable[[], float] = time.time,
                  tlog_path: str | None = None,
                  events: Callable[[dict], None] | None = None,
                  sensor=None, bearing_out=None, bearing_rate: float = 50.0,
-                 time_scale: float = 1.0, truth_out=None, truth_rate: float = 100.0):
+                 truth_out=None, truth_rate: float = 100.0):
         self.config = config or MavlinkVehicleConfig()
-        self.time_scale = check_time_scale(time_scale)
-        self.clock = clock
-        self.model = RoverModel(self.config, t0=clock())
+        self.clock = clock if clock is not None else process_clock(1.0)
+        if isinstance(self.clock, ScaledClock):
+            self.now: Callable[[], float] = self.clock.now
+            self._wall_seconds: Callable[[float], float] = self.clock.wall_seconds
+        else:  # a function of a fake time (in-process tests)
+            self.now, self._wall_seconds = self.clock, lambda dt: dt   # waits as at scale 1
+        self.model = RoverModel(self.config, t0=self.now())
         self._wall = wall_clock
         self._tlog_path = tlog_path
         self._tlog: TlogWriter | None = None
@@ -351,7 +368,7 @@ class MavlinkVehicle:
     # ------------------------------------------------------------------ one cycle
     def spin_once(self, now: float | None = None) -> None:
         """Handle every pending message, advance the model to `now` and send due streams."""
-        now = self.clock() if now is None else now
+        now = self.now() if now is None else now
         drain(self.conn, lambda m: self._handle(m, now))
         self.model.advance(now)
         self._send_streams(now)
@@ -389,7 +406,7 @@ class MavlinkVehicle:
             self.counters["setpoints"] += 1
             if self.setpoint_log is not None:
                 # the time it is read, not the cycle's `now` (taken before the read)
-                self.setpoint_log.append((self.clock(), msg.get_seq(), msg.get_srcSystem()))
+                self.setpoint_log.append((self.now(), msg.get_seq(), msg.get_srcSystem()))
             self.model.set_position_target(msg.coordinate_frame, msg.type_mask, msg.vx,
                                            msg.vy, msg.yaw_rate, now)
         elif mtype == "STATUSTEXT":
@@ -425,7 +442,7 @@ class MavlinkVehicle:
         if (self.bearing_out is not None and self.sensor is not None
                 and self._due("bearing", self.bearing_rate, now)):
             frame = self.sensor.measure(self.model.plant.pose, stamp=now)
-            self.bearing_out.send(frame, age=max(0.0, self.clock() - now))
+            self.bearing_out.send(frame, age=max(0.0, self.now() - now))
         if self.truth_out is not None and self._due("truth", self.truth_rate, now):
             self.truth_out.send(now, self.model.plant.pose)
 
@@ -444,20 +461,20 @@ class MavlinkVehicle:
     def run(self, duration: float, status_rate: float = 0.0,
             status: Callable[[dict], None] | None = None,
             should_stop: Callable[[], bool] = lambda: False) -> None:
-        """Serve for `duration` s (bounded); wakes on every received packet."""
-        start = self.clock()
+        """Serve for `duration` s of the clock (bounded); wakes on every received packet."""
+        start = self.now()
         next_status = start
         fd = getattr(self.conn, "fd", None)
         max_wait = 1.0 / self.config.physics_rate
         while not should_stop():
-            now = self.clock()
+            now = self.now()
             if now - start >= duration:
                 break
             self.spin_once(now)
             if status is not None and status_rate > 0 and now >= next_status:
                 next_status = now + 1.0 / status_rate
                 status(self.model.status())
-            wait = max(0.0, min(max_wait, self.next_deadline() - self.clock())) / self.time_scale
+            wait = self._wall_seconds(max(0.0, min(max_wait, self.next_deadline() - self.now())))
             if fd is not None:
                 try:
                     select.select([fd], [], [], wait)
@@ -476,12 +493,6 @@ def simulated_scene(seed: int, noise_deg: float = 0.0, *, world_config=None,
     `sensor_config` with outliers/dropouts); the target view is the noise-free frame at
     the origin, heading 0. The controller side of the bench calls this with the same
     seed to get the taught target view (`tt1d hil` reads ``--target-view`` instead)."""
-    import numpy as np
-
-    from hil_sim.config import PAPER_SCENE, SensorConfig
-    from hil_sim.sensor import BearingSensor
-    from hil_sim.world import LandmarkWorld
-
     world_ss, noise_ss = np.random.SeedSequence(int(seed)).spawn(2)
     world = LandmarkWorld.random(np.random.default_rng(world_ss), world_config or PAPER_SCENE,
                                  path=path)
@@ -489,6 +500,16 @@ def simulated_scene(seed: int, noise_deg: float = 0.0, *, world_config=None,
     sensor = BearingSensor(world, sensor_config or SensorConfig(noise_deg=noise_deg),
                            rng=np.random.default_rng(noise_ss))
     return sensor, target
+
+
+def process_clock(time_scale: float) -> ScaledClock:
+    """The vehicle process's clock at ``time_scale`` (`check_time_scale`). At scale 1 it
+    is the system monotonic clock itself, so that its stamps (``status`` ``t``, the
+    ``--setpoint-log``) compare with other processes' (bench/mavlink_path.py,
+    tests/test_mavlink_hil.py); at any other scale it counts simulated s from 0, like the
+    CAN node's."""
+    t0 = time.monotonic()
+    return ScaledClock(time_scale, start=t0 if time_scale == 1.0 else 0.0, origin=t0)
 
 
 class _LoggingSender:
@@ -507,14 +528,7 @@ class _LoggingSender:
         self.sender.close()
 
 
-def main(argv=None) -> int:
-    """Run the simulated ArduPilot Rover as a process. Prints the event protocol of
-    hil_sim.events on stdout (ready, status at --status-rate Hz, ack, statustext, exit);
-    exits after --duration s or on SIGTERM/SIGINT. Time runs --time-scale times faster
-    than the wall (every duration and rate is simulated); at scale 1 it is the system
-    monotonic clock."""
-    import argparse
-
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m hil_sim.mavlink_vehicle",
                                  description=main.__doc__)
     ap.add_argument("--connection", default=MavlinkVehicleConfig().connection)
@@ -560,88 +574,129 @@ def main(argv=None) -> int:
     ap.add_argument("--target-view", default=None, metavar="FILE",
                     help="write the target view of the scene (noise-free, at the origin, "
                          "heading 0) as a tt1d target view JSON file (the teach step)")
-    args = ap.parse_args(argv)
+    return ap
 
-    def mode_arg(text: str) -> int:
-        t = str(text).upper()
-        if t in ROVER_MODES:
-            return ROVER_MODES[t]
-        return int(t)
 
-    scenario = None
+def _mode(text: str) -> int:
+    """A Rover mode by name or number."""
+    t = str(text).upper()
+    return ROVER_MODES[t] if t in ROVER_MODES else int(t)
+
+
+@dataclass
+class VehicleSetup:
+    """The process's arguments resolved (the scenario over the flags).
+
+    config:       the vehicle's configuration.
+    time_scale:   simulated s per wall s (`check_time_scale`).
+    scenario:     the `hil_sim.scenario.Scenario` of ``--scenario`` (None: flags only).
+    seed:         seed of the landmark world and the sensor noise.
+    bearing_rate: Hz (simulated) of the published bearing frames.
+    """
+
+    config: MavlinkVehicleConfig
+    time_scale: float
+    scenario: Scenario | None
+    seed: int
+    bearing_rate: float
+
+
+def load_setup(args: argparse.Namespace) -> VehicleSetup:
+    """The vehicle's configuration of the command line ``args`` (``--scenario`` replaces
+    the flags it names); raises ValueError (ScenarioError and pydantic's ValidationError
+    included)."""
+    scenario = load_scenario(args.scenario) if args.scenario else None
+    refuse_modes = [_mode(m) for m in args.refuse_mode]
+    refuse_arm = args.refuse_arm
+    pose = (args.pose[0], args.pose[1], math.radians(args.pose[2]))
+    seed, bearing_rate, guided_timeout = args.seed, args.bearing_rate, args.guided_timeout
+    time_scale = 1.0
+    extra = {}
+    if scenario is not None:
+        pose, seed = scenario.initial_rad, scenario.seed
+        bearing_rate, guided_timeout = scenario.bearing_rate, scenario.guided_timeout
+        time_scale = scenario.time_scale
+        if scenario.inject.refuse_mode:
+            refuse_modes.append(ROVER_MODES["GUIDED"])
+        refuse_arm = refuse_arm or scenario.inject.refuse_arm
+        if scenario.plant is not None:
+            extra["plant"] = scenario.plant
+    if args.time_scale is not None:
+        try:
+            time_scale = check_time_scale(args.time_scale)
+        except ValueError as exc:
+            raise ValueError(f"--time-scale: {exc} (got {args.time_scale:g})") from None
+    forbid = ([_mode(m) for m in args.forbid_arm_in] if args.forbid_arm_in is not None
+              else [ROVER_MODES["INITIALISING"]])
+    config = MavlinkVehicleConfig(
+        connection=args.connection, system_id=args.system_id, signing_key=args.signing_key,
+        initial_mode=_mode(args.initial_mode),
+        refuse_modes=refuse_modes, arm_forbidden_modes=forbid,
+        refuse_arm=refuse_arm, guided_timeout=guided_timeout,
+        heartbeat_rate=args.heartbeat_rate, attitude_rate=args.attitude_rate,
+        position_rate=args.position_rate, initial_pose=pose, **extra)
+    return VehicleSetup(config, time_scale, scenario, seed, bearing_rate)
+
+
+def _scene_outputs(args: argparse.Namespace, setup: VehicleSetup, clock: ScaledClock,
+                   stack: contextlib.ExitStack, bearing_log: list | None):
+    """The teach step (``--target-view``) and the vehicle's simulator outputs: (bearing
+    sensor or None, bearing frame sender or None, true-pose sender or None); the senders
+    close with ``stack``."""
+    sensor = sender = truth_out = None
+    if args.bearings_out or args.target_view:
+        sc = setup.scenario
+        if sc is not None:
+            sensor, target = simulated_scene(
+                setup.seed, world_config=sc.world, sensor_config=sc.sensor,
+                path=[setup.config.initial_pose[:2], (0.0, 0.0)])
+        else:
+            sensor, target = simulated_scene(setup.seed, args.bearing_noise_deg)
+        if args.target_view:
+            save_target_view(args.target_view, target)
+    if args.bearings_out:
+        host, port = args.bearings_out.rsplit(":", 1)
+        sender = _LoggingSender(BearingUdpSender(host, int(port)), clock.now, bearing_log)
+        stack.callback(sender.close)
+    if args.truth_udp:
+        truth_out = TruthPoseSender(*args.truth_udp)
+        stack.callback(truth_out.close)
+    return sensor, sender, truth_out
+
+
+def main(argv=None) -> int:
+    """Run the simulated ArduPilot Rover as a process. Prints the event protocol of
+    hil_sim.events on stdout (ready, status at --status-rate Hz, ack, statustext, exit);
+    exits after --duration s or on SIGTERM/SIGINT. Time runs --time-scale times faster
+    than the wall (every duration and rate is simulated); at scale 1 it is the system
+    monotonic clock."""
+    args = build_parser().parse_args(argv)
     try:
-        if args.scenario:
-            from hil_sim.scenario import load_scenario
-
-            scenario = load_scenario(args.scenario)
-        refuse_modes = [mode_arg(m) for m in args.refuse_mode]
-        refuse_arm = args.refuse_arm
-        pose = (args.pose[0], args.pose[1], math.radians(args.pose[2]))
-        seed, bearing_rate, guided_timeout = args.seed, args.bearing_rate, args.guided_timeout
-        time_scale = 1.0
-        extra = {}
-        if scenario is not None:
-            pose, seed = scenario.initial_rad, scenario.seed
-            bearing_rate, guided_timeout = scenario.bearing_rate, scenario.guided_timeout
-            time_scale = scenario.time_scale
-            if scenario.inject.refuse_mode:
-                refuse_modes.append(ROVER_MODES["GUIDED"])
-            refuse_arm = refuse_arm or scenario.inject.refuse_arm
-            if scenario.plant is not None:
-                extra["plant"] = scenario.plant
-        if args.time_scale is not None:
-            try:
-                time_scale = check_time_scale(args.time_scale)
-            except ValueError as exc:
-                raise ValueError(f"--time-scale: {exc} (got {args.time_scale:g})") from None
-        forbid = ([mode_arg(m) for m in args.forbid_arm_in] if args.forbid_arm_in is not None
-                  else [ROVER_MODES["INITIALISING"]])
-        cfg = MavlinkVehicleConfig(
-            connection=args.connection, system_id=args.system_id, signing_key=args.signing_key,
-            initial_mode=mode_arg(args.initial_mode),
-            refuse_modes=refuse_modes, arm_forbidden_modes=forbid,
-            refuse_arm=refuse_arm, guided_timeout=guided_timeout,
-            heartbeat_rate=args.heartbeat_rate, attitude_rate=args.attitude_rate,
-            position_rate=args.position_rate, initial_pose=pose, **extra)
+        setup = load_setup(args)
     except ValueError as exc:  # ScenarioError and pydantic's ValidationError included
         emit("bad_config", error=str(exc))
         return 2
-
-    # scale 1 is the system monotonic clock (the bench and the tests compare stamps across
-    # processes); other scales count simulated s from the start
-    t0 = time.monotonic()
-    clock = ScaledClock(time_scale, start=t0 if time_scale == 1.0 else 0.0, origin=t0).now
-
-    sensor = sender = None
+    clock = process_clock(setup.time_scale)
     bearing_log = [] if args.setpoint_log else None
-    if args.bearings_out or args.target_view:
-        if scenario is not None:
-            sensor, target = simulated_scene(
-                seed, world_config=scenario.world, sensor_config=scenario.sensor,
-                path=[pose[:2], (0.0, 0.0)])
-        else:
-            sensor, target = simulated_scene(seed, args.bearing_noise_deg)
-        if args.target_view:
-            from firmware_py.vision.target_view import save_target_view
+    with contextlib.ExitStack() as stack:
+        sensor, sender, truth_out = _scene_outputs(args, setup, clock, stack, bearing_log)
+        vehicle = MavlinkVehicle(setup.config, clock=clock, tlog_path=args.record_mavlink,
+                                 events=lambda record: emit(**record),
+                                 sensor=sensor, bearing_out=sender,
+                                 bearing_rate=setup.bearing_rate, truth_out=truth_out,
+                                 truth_rate=args.truth_rate)
+        stack.callback(vehicle.close)
+        should_stop = _stop_on_signals()
+        try:
+            vehicle.open()
+        except Exception as exc:  # noqa: BLE001 - any failure to open the link ends the process
+            emit("fault", error=f"cannot open {setup.config.connection}: {exc}")
+            return 1
+        return _serve(args, vehicle, setup.time_scale, bearing_log, should_stop)
 
-            save_target_view(args.target_view, target)
-    if args.bearings_out:
-        from drivers.bearing_udp import BearingUdpSender
 
-        host, port = args.bearings_out.rsplit(":", 1)
-        sender = _LoggingSender(BearingUdpSender(host, int(port)), clock, bearing_log)
-    truth_out = None
-    if args.truth_udp:
-        from hil_sim.truth_udp import TruthPoseSender
-
-        truth_out = TruthPoseSender(*args.truth_udp)
-    vehicle = MavlinkVehicle(cfg, clock=clock, tlog_path=args.record_mavlink,
-                             events=lambda record: emit(**record),
-                             sensor=sensor, bearing_out=sender, bearing_rate=bearing_rate,
-                             time_scale=time_scale, truth_out=truth_out,
-                             truth_rate=args.truth_rate)
-    if args.setpoint_log:
-        vehicle.setpoint_log = []
+def _stop_on_signals() -> Callable[[], bool]:
+    """SIGTERM and SIGINT ask the process to stop; returns whether one came."""
     stop = {"flag": False}
 
     def on_signal(signum, frame):
@@ -649,34 +704,33 @@ def main(argv=None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    try:
-        vehicle.open()
-    except Exception as exc:  # noqa: BLE001
-        emit("fault", error=f"cannot open {cfg.connection}: {exc}")
-        for out in (truth_out, sender):
-            close = getattr(out, "close", None)
-            if callable(close):
-                close()
-        return 1
-    emit("ready", connection=cfg.connection, time_scale=time_scale)
+    return lambda: stop["flag"]
+
+
+def _serve(args: argparse.Namespace, vehicle: MavlinkVehicle, time_scale: float,
+           bearing_log: list | None, should_stop: Callable[[], bool]) -> int:
+    """Serve until ``should_stop()`` or ``--duration`` (simulated s); the ``exit`` event
+    (and the ``--setpoint-log``) in every case. Returns the exit code."""
+    if args.setpoint_log:
+        vehicle.setpoint_log = []
+    emit("ready", connection=vehicle.config.connection, time_scale=time_scale)
     try:
         vehicle.run(args.duration, status_rate=args.status_rate,
-                    status=lambda status: emit("status", **status),
-                    should_stop=lambda: stop["flag"])
+                    status=lambda status: emit("status", **status), should_stop=should_stop)
     finally:
-        emit("exit", **{**vehicle.model.status(), **vehicle.counters})
-        if args.setpoint_log and vehicle.setpoint_log is not None:
-            with open(args.setpoint_log, "w") as fh:
-                for t, seq, src in vehicle.setpoint_log:
-                    fh.write(f"setpoint {t:.9f} {seq} {src}\n")
-                for t, seq in bearing_log or []:
-                    fh.write(f"bearing {t:.9f} {seq}\n")
-        vehicle.close()
-        if sender is not None and hasattr(sender, "close"):
-            sender.close()
-        if truth_out is not None:
-            truth_out.close()
+        emit("exit", **vehicle.model.status(), **vehicle.counters)
+        if args.setpoint_log:
+            _write_setpoint_log(args.setpoint_log, vehicle.setpoint_log, bearing_log)
     return 0
+
+
+def _write_setpoint_log(path: str, setpoints, bearings) -> None:
+    """The bench's log: ``setpoint RX_TIME SEQ SRC`` and ``bearing TX_TIME SEQ`` lines."""
+    with open(path, "w") as fh:
+        for t, seq, src in setpoints or []:
+            fh.write(f"setpoint {t:.9f} {seq} {src}\n")
+        for t, seq in bearings or []:
+            fh.write(f"bearing {t:.9f} {seq}\n")
 
 
 if __name__ == "__main__":  # pragma: no cover

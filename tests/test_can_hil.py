@@ -43,7 +43,7 @@ ROBOT = RobotConfig(wheel_radius=0.08, wheel_separation=0.4, gear_ratio=1.0,
 
 def vcan_skip_reason(channel: str = "vcan0") -> str | None:
     """None when kernel SocketCAN with `channel` is usable here, else why not."""
-    from firmware_py.app.hil import kernel_can_unavailable
+    from firmware_py.app.hil.simulator_command import kernel_can_unavailable
     return kernel_can_unavailable(channel)
 
 
@@ -134,7 +134,8 @@ def start_node(tmp_path, transport):
 
 
 def stop_node(proc: Proc) -> dict:
-    """SIGTERM the node and return its exit event (counters, truth, server)."""
+    """SIGTERM the node and return its exit event (t, pose, the node's ground truth,
+    counters, server)."""
     proc.p.send_signal(signal.SIGTERM)
     stats = proc.event("exit", timeout=10)
     assert proc.p.wait(10) == 0
@@ -188,9 +189,8 @@ def test_startup_drive_stop_and_recording(start_node, driver, tmp_path):
     drv.stop()
     time.sleep(0.3)  # let the node take the stop frames
     stats = stop_node(node)
-    truth = stats["truth"]
-    assert truth["left_state"] == 1 and truth["right_state"] == 1
-    assert truth["z"] > -1.0 + 0.1  # it moved forward
+    assert stats["left_state"] == 1 and stats["right_state"] == 1
+    assert stats["pose"][1] > -1.0 + 0.1  # it moved forward (z)
     assert stats["counters"].get("garbage", 0) == 0
     # the recording: python-can's reader, decodable with the DBC through cantools
     db = cantools.database.load_string(data_file(cs.DBC_FILE).read_text(), database_format="dbc")
@@ -260,12 +260,11 @@ def test_base_watchdog_stops_the_wheels_when_the_controller_is_killed(start_node
         stats = stop_node(node)
     finally:
         ctl.kill()
-    truth = stats["truth"]
     for side in ("left", "right"):
-        assert truth[f"{side}_state"] == cs.AxisState.IDLE
-        assert truth[f"{side}_error"] & cs.AxisError.WATCHDOG_TIMER_EXPIRED
-        assert abs(truth[f"{side}_vel"]) < 1e-3
-    assert abs(truth["v"]) < 1e-3
+        assert stats[f"{side}_state"] == cs.AxisState.IDLE
+        assert stats[f"{side}_error"] & cs.AxisError.WATCHDOG_TIMER_EXPIRED
+        assert abs(stats[f"{side}_vel"]) < 1e-3
+    assert abs(stats["v"]) < 1e-3
     rows = truth_log.read_text().splitlines()
     header = rows[0].split(",")
     vs = [float(r.split(",")[header.index("v")]) for r in rows[1:]]
@@ -361,7 +360,7 @@ def test_garbage_frames_are_counted_and_ignored_without_disturbing_the_loop(star
     assert nc["garbage"] == 5 * rounds  # likewise the node sees the bad status frames
     assert nc["garbage_dlc"] == 2 * rounds and nc["garbage_non_finite"] == 2 * rounds
     assert nc["garbage_unknown_cmd"] == rounds
-    assert stats["truth"]["left_error"] == 0 and stats["truth"]["right_error"] == 0
+    assert stats["left_error"] == 0 and stats["right_error"] == 0
 
 
 def test_node_publishes_bearing_frames_and_the_target_view(start_node, tmp_path):

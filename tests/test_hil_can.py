@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_py.app.hil import kernel_can_unavailable
+from firmware_py.app.hil.simulator_command import kernel_can_unavailable
 from firmware_py.runtime.records import read_events, read_telemetry
 
 pytestmark = pytest.mark.hil
@@ -149,8 +149,8 @@ def test_controller_faults_cleanly_when_the_simulator_is_killed(hil, bus):
     assert n >= 1 and peak == 0.0
     kinds = [e["kind"] for e in read_events(s["run_dir"])]
     assert "end" in kinds
-    # no ground truth after a SIGKILL: the last STATUS line is reported as such
-    assert s["truth_source"] is None or "STATUS" in s["truth_source"]
+    # no ground truth after a SIGKILL: the last status event is reported as such
+    assert s["truth_source"] is None or "status event" in s["truth_source"]
 
 
 def test_controller_faults_and_the_wheels_stop_when_heartbeats_stop(hil, bus):
@@ -171,7 +171,8 @@ def test_controller_faults_and_the_wheels_stop_when_heartbeats_stop(hil, bus):
     assert abs(final["left_vel"]) < 1e-3 and abs(final["right_vel"]) < 1e-3
     assert abs(final["v"]) < 1e-3 and abs(final["w"]) < 1e-3
     # it had been moving before the fault
-    assert math.hypot(final["x"] + 0.55, final["z"] + 1.35) > 0.02
+    x, z, _ = final["pose"]
+    assert math.hypot(x + 0.55, z + 1.35) > 0.02
 
 
 def test_rendered_camera_images_of_the_true_pose_drive_the_robot_over_can(hil):

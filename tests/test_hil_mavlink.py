@@ -94,7 +94,7 @@ def test_vehicle_killed_mid_run_is_a_link_loss_fault_and_exit_1(hil):
 def test_homing_routed_through_mavproxy_reaches_the_target(hil):
     """The ground-station compatibility run of issue 6: vehicle -> MAVProxy -> controller
     (and back), homing still within 3 cm and 1 deg."""
-    from firmware_py.app.hil import mavproxy_command
+    from firmware_py.app.hil.mavproxy import mavproxy_command
 
     if mavproxy_command() is None:
         pytest.skip("MAVProxy is not installed (.ci/run: pip install --no-deps mavproxy)")

@@ -53,11 +53,11 @@ def test_every_time_scale_field_and_clock_has_the_one_limit():
             with pytest.raises(ValidationError, match="time_scale"):
                 model(time_scale=bad, **extra)
     assert ScaledClock(MAX_TIME_SCALE).scale == MAX_TIME_SCALE
-    assert MavlinkVehicle(time_scale=MAX_TIME_SCALE).time_scale == MAX_TIME_SCALE
+    assert MavlinkVehicle(clock=ScaledClock(MAX_TIME_SCALE)).clock.scale == MAX_TIME_SCALE
     with pytest.raises(ValueError, match="scale: input should be less than or equal"):
         ScaledClock(ABOVE_MAX)
     with pytest.raises(ValueError, match="less than or equal"):
-        MavlinkVehicle(time_scale=ABOVE_MAX)
+        MavlinkVehicle(clock=ScaledClock(ABOVE_MAX))
 
 
 def test_scaled_clock_with_start_at_its_origin_is_the_monotonic_clock():
@@ -74,10 +74,10 @@ def test_scaled_clock_with_start_at_its_origin_is_the_monotonic_clock():
 @pytest.mark.parametrize("event, fields", [
     ("ready", {"port": 40001, "interface": "socketcand", "channel": "vcan0",
                "landmarks": 60, "time_scale": 3.0}),
-    ("status", {"t": 1.5, "x": 0.25, "z": -1.0, "phi": -0.3}),
+    ("status", {"t": 1.5, "pose": [0.25, -1.0, -0.3], "v": 0.1, "left_state": 8}),
     ("status", {"t": 1.5, "pose": [0.25, -1.0, -0.3], "mode": "GUIDED", "armed": True}),
-    ("exit", {"counters": {"tx_heartbeat": 3}, "truth": {"t": 2.0, "x": 0.0, "z": 0.0,
-                                                         "phi": 0.0}, "server": None}),
+    ("exit", {"t": 2.0, "pose": [0.0, 0.0, 0.0], "counters": {"tx_heartbeat": 3},
+              "server": None}),
     ("bad_config", {"error": "--time-scale: input should be greater than 0"}),
     ("statustext", {"text": "tt1d: phase done", "severity": 6, "src": [255, 190]}),
 ])
@@ -106,19 +106,26 @@ def test_garbage_lines_are_not_events(line):
     assert parse_event(line) is None
 
 
-def test_exit_reports_become_one_flat_final_report():
-    from firmware_py.app.hil.processes import final_report, pose_of
+def test_both_simulators_report_t_and_pose_in_one_flat_shape():
+    """`BaseNode.status` and `RoverModel.status` (the status and exit events) start
+    with the same flat ``t`` and ``pose`` (`truth_fields`), read by `event_pose`."""
+    from drivers.config import CanTransportConfig
+    from firmware_py.core.robot import RobotConfig
+    from hil_sim.can_node import BaseNode, CanNodeConfig
+    from hil_sim.events import event_pose, truth_fields
+    from hil_sim.mavlink_vehicle import MavlinkVehicleConfig, RoverModel
 
-    can = parse_event(format_event("exit", counters={"garbage": 0}, server=None,
-                                   truth={"t": 3.0, "x": 0.1, "z": -0.2, "phi": 0.03}))
-    final = final_report(can)
-    assert final["counters"] == {"garbage": 0} and final["t"] == 3.0 and "truth" not in final
-    assert pose_of(final) == (0.1, -0.2, 0.03)
-    vehicle = parse_event(format_event("exit", t=4.0, pose=[0.1, -0.2, 0.03], commands=3))
-    assert final_report(vehicle) == vehicle and pose_of(final_report(vehicle)) == (0.1, -0.2,
-                                                                                   0.03)
-    assert pose_of({"pose": [1e400, 0, 0]}) is None and pose_of({"x": 10**400, "z": 0,
-                                                                 "phi": 0}) is None
+    assert truth_fields(3, (0.1, -0.2, 0.03)) == {"t": 3.0, "pose": [0.1, -0.2, 0.03]}
+    node = BaseNode(CanTransportConfig(), RobotConfig(),
+                    CanNodeConfig(initial=(0.1, -0.2, 0.03)), t0=3.0)
+    rover = RoverModel(MavlinkVehicleConfig(initial_pose=(0.1, -0.2, 0.03)), t0=3.0)
+    for status in (node.status(), rover.status()):
+        assert {k: status[k] for k in ("t", "pose")} == truth_fields(3.0, (0.1, -0.2, 0.03))
+        exit_event = parse_event(format_event("exit", **status, counters={"garbage": 0}))
+        assert event_pose(exit_event) == (0.1, -0.2, 0.03) and exit_event["t"] == 3.0
+    assert "x" not in node.status() and node.snapshot()["x"] == 0.1   # the CSV row is flat
+    assert event_pose({"pose": [1e400, 0, 0]}) is None
+    assert event_pose({"pose": [10**400, 0, 0]}) is None
 
 
 # ----------------------------------------------------------------------------- arguments
@@ -175,7 +182,7 @@ def test_both_simulators_take_their_duration_and_status_rate_in_simulated_second
     assert None not in events, p.stdout
     names = [e["event"] for e in events]
     assert names[0] == "ready" and names[-1] == "exit" and events[0]["time_scale"] == 10.0
-    final = events[-1].get("truth", events[-1])
+    final = events[-1]
     assert 9.5 <= final["t"] <= 12.0
     assert 15 <= names.count("status") <= 22
     assert wall < 10.0          # not 10 wall seconds (interpreter start-up included)

@@ -14,8 +14,15 @@ import yaml
 from test_loop_support import Rig, ScriptedController
 
 from drivers.fakes import FakeBase
-from firmware_py.app import hil
 from firmware_py.app.config import validate_config
+from firmware_py.app.hil import register
+from firmware_py.app.hil.controller_config import controller_config_data, patch_config
+from firmware_py.app.hil.mavproxy import mavproxy_args, wait_for_vehicle_heartbeat
+from firmware_py.app.hil.monitor import Monitor
+from firmware_py.app.hil.processes import free_udp_port
+from firmware_py.app.hil.run import build_scenario
+from firmware_py.app.hil.simulator_command import kernel_can_unavailable, simulator_args
+from firmware_py.app.usage import UsageError
 from firmware_py.core.schema import ConfigError
 from firmware_py.data import data_file
 from firmware_py.runtime.phases import Phase
@@ -126,9 +133,9 @@ def test_node_config_is_a_valid_can_node_file_with_the_controllers_geometry():
 # ----------------------------------------------------------------------------- config
 def _cfg(transport="can", **kw):
     sc = Scenario(transport=transport, time_scale=5.0, seed=11)
-    data, src = hil.controller_config_data(sc, None)
-    return validate_config(hil.patch_config(data, sc, bearing_port=40001, mavlink_port=40002,
-                                            can_port=40003, **kw), src)
+    data, src = controller_config_data(sc, None)
+    return validate_config(patch_config(data, sc, bearing_port=40001, mavlink_port=40002,
+                                        can_port=40003, **kw), src)
 
 
 def test_patched_config_is_a_hil_transport_at_the_scenario_time_scale():
@@ -155,24 +162,24 @@ def test_time_scale_and_a_missing_target_need_the_hil_flag_off_the_simulator():
 
 
 def test_controller_config_of_the_wrong_transport_is_a_usage_error(tmp_path):
-    with pytest.raises(hil.UsageError, match="transport.kind is 'mavlink'"):
-        hil.controller_config_data(Scenario(transport="can"),
-                                   str(data_file("hil-mavlink.yaml")))
-    with pytest.raises(hil.UsageError, match="cannot read"):
-        hil.controller_config_data(Scenario(), str(tmp_path / "nope.yaml"))
+    with pytest.raises(UsageError, match="transport.kind is 'mavlink'"):
+        controller_config_data(Scenario(transport="can"),
+                               str(data_file("hil-mavlink.yaml")))
+    with pytest.raises(UsageError, match="cannot read"):
+        controller_config_data(Scenario(), str(tmp_path / "nope.yaml"))
 
 
 def test_simulator_command_lines(tmp_path):
     cfg = _cfg()
     sc = Scenario(time_scale=5.0)
-    args = hil.simulator_args(sc, cfg, tmp_path, bearing_port=40001, mavlink_port=None,
-                              record=None)
+    args = simulator_args(sc, cfg, tmp_path, bearing_port=40001, mavlink_port=None,
+                          record=None)
     assert args[0] == "hil_sim.can_node" and "--target-view" in args
     assert args[args.index("--port") + 1] == "0" and "--serve" in args
     assert (tmp_path / "node.yaml").exists()
     sc = Scenario(transport="mavlink", time_scale=4.0)
-    args = hil.simulator_args(sc, _cfg("mavlink"), tmp_path, bearing_port=40001,
-                              mavlink_port=40002, record="x.tlog")
+    args = simulator_args(sc, _cfg("mavlink"), tmp_path, bearing_port=40001,
+                          mavlink_port=40002, record="x.tlog")
     assert args[0] == "hil_sim.mavlink_vehicle"
     assert args[args.index("--connection") + 1] == "udpout:127.0.0.1:40002"
     assert load_scenario(args[args.index("--scenario") + 1]) == sc
@@ -180,11 +187,11 @@ def test_simulator_command_lines(tmp_path):
     assert args[-2:] == ["--record-mavlink", "x.tlog"]
     # routed through MAVProxy: the vehicle sends to MAVProxy's master port, MAVProxy
     # forwards to the controller's port
-    args = hil.simulator_args(sc, _cfg("mavlink"), tmp_path, bearing_port=40001,
-                              mavlink_port=40002, record=None, vehicle_port=40005)
+    args = simulator_args(sc, _cfg("mavlink"), tmp_path, bearing_port=40001,
+                          mavlink_port=40002, record=None, vehicle_port=40005)
     assert args[args.index("--connection") + 1] == "udpout:127.0.0.1:40005"
-    mp = hil.mavproxy_args(["mavproxy"], master_port=40005, out_port=40002,
-                           state_dir=tmp_path)
+    mp = mavproxy_args(["mavproxy"], master_port=40005, out_port=40002,
+                       state_dir=tmp_path)
     assert mp[:3] == ["mavproxy", "--master=udpin:127.0.0.1:40005",
                       "--out=udpout:127.0.0.1:40002"]
     assert "--daemon" in mp and "--non-interactive" in mp and "--default-modules=" in mp
@@ -193,21 +200,21 @@ def test_simulator_command_lines(tmp_path):
 def test_rendered_camera_command_lines_stream_the_truth_pose_instead_of_bearings(tmp_path):
     sc = Scenario(camera="rendered")
     with pytest.raises(ValueError, match="truth pose port"):
-        hil.simulator_args(sc, _cfg(), tmp_path, bearing_port=40001, mavlink_port=None,
-                           record=None)
-    args = hil.simulator_args(sc, _cfg(), tmp_path, bearing_port=40001, mavlink_port=None,
-                              record=None, truth_port=40007)
+        simulator_args(sc, _cfg(), tmp_path, bearing_port=40001, mavlink_port=None,
+                       record=None)
+    args = simulator_args(sc, _cfg(), tmp_path, bearing_port=40001, mavlink_port=None,
+                          record=None, truth_port=40007)
     assert args[args.index("--truth-udp") + 1] == "127.0.0.1:40007"
     node = NodeFileConfig.model_validate(yaml.safe_load((tmp_path / "node.yaml").read_text()))
     assert node.node.bearing_port is None          # no bearing frames from the node
     sc = Scenario(transport="mavlink", camera="rendered")
-    args = hil.simulator_args(sc, _cfg("mavlink"), tmp_path, bearing_port=40001,
-                              mavlink_port=40002, record=None, truth_port=40007)
+    args = simulator_args(sc, _cfg("mavlink"), tmp_path, bearing_port=40001,
+                          mavlink_port=40002, record=None, truth_port=40007)
     assert "--bearings-out" not in args
     assert args[args.index("--truth-udp") + 1] == "127.0.0.1:40007"
     sc = Scenario(transport="mavlink")              # bearings: no truth stream
-    args = hil.simulator_args(sc, _cfg("mavlink"), tmp_path, bearing_port=40001,
-                              mavlink_port=40002, record=None, truth_port=40007)
+    args = simulator_args(sc, _cfg("mavlink"), tmp_path, bearing_port=40001,
+                          mavlink_port=40002, record=None, truth_port=40007)
     assert "--truth-udp" not in args and "--bearings-out" in args
 
 
@@ -272,7 +279,7 @@ def test_mavproxy_route_check_needs_a_heartbeat_of_the_vehicle_system():
     from drivers.mavlink_protocol import ensure_mavlink2
 
     mavlink = ensure_mavlink2()
-    port = hil.free_udp_port()
+    port = free_udp_port()
 
     def send(sys_id):
         mav = mavlink.MAVLink(None, srcSystem=sys_id, srcComponent=1)
@@ -286,25 +293,25 @@ def test_mavproxy_route_check_needs_a_heartbeat_of_the_vehicle_system():
 
     t = threading.Thread(target=send, args=(7,))
     t.start()
-    assert not hil.wait_for_vehicle_heartbeat(port, 1, timeout=0.6)
+    assert not wait_for_vehicle_heartbeat(port, 1, timeout=0.6)
     t.join()
     t = threading.Thread(target=send, args=(1,))
     t.start()
-    assert hil.wait_for_vehicle_heartbeat(port, 1, timeout=5.0)
+    assert wait_for_vehicle_heartbeat(port, 1, timeout=5.0)
     t.join()
     t0 = time.monotonic()
-    assert not hil.wait_for_vehicle_heartbeat(port, 1, timeout=5.0, alive=lambda: False)
+    assert not wait_for_vehicle_heartbeat(port, 1, timeout=5.0, alive=lambda: False)
     assert time.monotonic() - t0 < 0.5
 
 
 def test_flags_build_the_scenario_and_bad_flags_are_usage_errors(tmp_path):
     parser = argparse.ArgumentParser()
-    hil.register(parser.add_subparsers())
+    register(parser.add_subparsers())
     ns = parser.parse_args(["hil", "--initial=0.8,-1.25,20", "--noise-deg", "0.2",
                             "--outlier-ratio", "0.2", "--seed", "4", "--landmarks", "50",
                             "--time-scale", "3", "--transport", "mavlink", "--refuse-arm",
                             "--mavproxy"])
-    sc = hil.build_scenario(ns)
+    sc = build_scenario(ns)
     assert sc.initial == (0.8, -1.25, 20.0) and sc.name == "custom"
     assert (sc.sensor.noise_deg, sc.sensor.outlier_ratio, sc.seed) == (0.2, 0.2, 4)
     assert (sc.world.landmarks, sc.time_scale, sc.transport) == (50, 3.0, "mavlink")
@@ -314,17 +321,17 @@ def test_flags_build_the_scenario_and_bad_flags_are_usage_errors(tmp_path):
     with pytest.raises(SystemExit):
         parser.parse_args(["hil", "--initial=1,nan,3"])
     ns = parser.parse_args(["hil", "--stop-heartbeats-at", "3", "--transport", "mavlink"])
-    with pytest.raises(hil.UsageError, match="CAN fault"):
-        hil.build_scenario(ns)
-    assert hil.build_scenario(parser.parse_args(["hil", "--camera", "rendered"])).camera == \
+    with pytest.raises(UsageError, match="CAN fault"):
+        build_scenario(ns)
+    assert build_scenario(parser.parse_args(["hil", "--camera", "rendered"])).camera == \
         "rendered"
-    with pytest.raises(hil.UsageError, match="camera: rendered runs at time_scale <= 2"):
-        hil.build_scenario(parser.parse_args(["hil", "--camera", "rendered", "--time-scale",
-                                              "5"]))
+    with pytest.raises(UsageError, match="camera: rendered runs at time_scale <= 2"):
+        build_scenario(parser.parse_args(["hil", "--camera", "rendered", "--time-scale",
+                                          "5"]))
 
 
 def test_kernel_can_check_gives_a_reason_or_none():
-    reason = hil.kernel_can_unavailable("tt1d-no-such-if0")
+    reason = kernel_can_unavailable("tt1d-no-such-if0")
     assert reason is not None and reason   # never silently "available"
 
 
@@ -338,7 +345,7 @@ def test_progress_line_shows_phase_true_distance_and_elapsed():
     rig = Rig(ScriptedController([(0.0, "bootstrap"), (1.0, "position")]))
     rig.until(Phase.POSITION)
     out = io.StringIO()
-    mon = hil.Monitor(rig.loop, _FakeSim(), Scenario(time_scale=2.0), stream=out)
+    mon = Monitor(rig.loop, _FakeSim(), Scenario(time_scale=2.0), stream=out)
     text = mon.progress_text(12.5)
     assert "phase position" in text and "true distance  0.500 m" in text
     assert "heading  -10.00 deg" in text and "t   12.5 s" in text and "x2" in text
@@ -355,7 +362,7 @@ def test_progress_on_a_terminal_refreshes_one_line():
     rig = Rig(ScriptedController([(0.0, "bootstrap")]))
     rig.until(Phase.BOOTSTRAP)
     out = _Tty()
-    mon = hil.Monitor(rig.loop, _FakeSim(), Scenario(), stream=out)
+    mon = Monitor(rig.loop, _FakeSim(), Scenario(), stream=out)
     mon._progress(1.0)
     mon._progress(2.0)
     assert mon.tty and out.getvalue().count("\r\x1b[K") == 2 and "\n" not in out.getvalue()
@@ -421,12 +428,12 @@ def test_readme_main_command_is_bare_tt1d_hil_on_the_embedded_default(tmp_path):
     assert commands[0].endswith("&& tt1d hil")
     assert commands[1].endswith("&& python3 -m pytest -q")
     parser = argparse.ArgumentParser()
-    hil.register(parser.add_subparsers())
-    sc = hil.build_scenario(parser.parse_args(["hil"]))
+    register(parser.add_subparsers())
+    sc = build_scenario(parser.parse_args(["hil"]))
     assert sc == Scenario() and sc.transport == "can" and sc.can_interface == "socketcand"
     assert not sc.inject.any and not sc.mavproxy
-    args = hil.simulator_args(sc, _cfg(), tmp_path, bearing_port=40001,
-                              mavlink_port=None, record=None)
+    args = simulator_args(sc, _cfg(), tmp_path, bearing_port=40001,
+                          mavlink_port=None, record=None)
     assert args[0] == "hil_sim.can_node" and "--serve" in args
 
 
@@ -449,12 +456,13 @@ def test_truth_stream_addresses_are_loopback_only_and_rates_positive():
 
 
 def test_final_pose_reports_are_parsed_defensively():
-    from firmware_py.app.hil import pose_of
-    assert pose_of({"x": 0.1, "z": -0.2, "phi": 0.03}) == (0.1, -0.2, 0.03)
-    assert pose_of({"pose": [0.1, -0.2, 0.03]}) == (0.1, -0.2, 0.03)
-    for bad in [{}, {"x": 1.0}, {"pose": 3}, {"pose": [1, 2]}, {"pose": ["a", 1, 2]},
-                {"x": float("nan"), "z": 0, "phi": 0}, None, "pose"]:
-        assert pose_of(bad) is None
+    from hil_sim.events import event_pose
+    assert event_pose({"t": 1.0, "pose": [0.1, -0.2, 0.03]}) == (0.1, -0.2, 0.03)
+    # one shape: flat x, z, phi is not a pose of the protocol
+    for bad in [{}, {"x": 1.0}, {"x": 0.1, "z": -0.2, "phi": 0.03}, {"pose": 3},
+                {"pose": [1, 2]}, {"pose": ["a", 1, 2]}, {"pose": [float("nan"), 0, 0]},
+                None, "pose"]:
+        assert event_pose(bad) is None
 
 
 def test_a_bare_name_loads_the_bundled_scenario(tmp_path, monkeypatch):

@@ -317,7 +317,7 @@ def test_signing_both_sides_and_mismatched_keys(procs):
 
 
 def test_through_mavproxy(procs, tmp_path):
-    from firmware_py.app.hil import mavproxy_args, mavproxy_command
+    from firmware_py.app.hil.mavproxy import mavproxy_args, mavproxy_command
 
     # the module with this interpreter: the mavproxy.py on PATH may be a pyenv shell shim
     command = mavproxy_command()

@@ -14,7 +14,9 @@ Three implementations:
 * `SimClock`: simulated time that only moves when told (``advance``) or when the loop
   sleeps (``sleep_until`` jumps to the deadline at once): tests are exact and fast.
 * `ScaledClock`: real time run ``scale`` times faster (or slower) than the wall, for
-  faster-than-real-time HIL runs: ``now = start + scale * (monotonic - origin)``.
+  faster-than-real-time HIL runs: ``now = start + scale * (monotonic - origin)``. It is
+  the one place where simulated and wall durations are converted (`wall_seconds`,
+  `sim_seconds`) and it sleeps simulated durations (`sleep`).
 
 A time scale (simulated s per wall s) is accepted in one range everywhere (the loop, the
 HIL scenario, both simulator processes): `check_time_scale`, `TimeScale` for pydantic
@@ -126,7 +128,20 @@ class ScaledClock:
         self._start = float(start)
 
     def now(self) -> float:
-        return self._start + self.scale * (self._real.now() - self._origin)
+        return self._start + self.sim_seconds(self._real.now() - self._origin)
 
     def sleep_until(self, deadline: float) -> None:
-        self._real.sleep_until(self._origin + (deadline - self._start) / self.scale)
+        self._real.sleep_until(self._origin + self.wall_seconds(deadline - self._start))
+
+    def sleep(self, dt: float) -> None:
+        """Sleep ``dt`` s of this clock (simulated s; at once when ``dt <= 0``)."""
+        self.sleep_until(self.now() + dt)
+
+    def wall_seconds(self, dt: float) -> float:
+        """The wall seconds that ``dt`` s of this clock (simulated s) take: ``dt / scale``."""
+        return dt / self.scale
+
+    def sim_seconds(self, dt_wall: float) -> float:
+        """The s of this clock (simulated s) that pass in ``dt_wall`` wall seconds:
+        ``dt_wall * scale``."""
+        return dt_wall * self.scale

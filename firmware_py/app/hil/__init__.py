@@ -42,47 +42,18 @@ import json
 import logging
 import sys
 
-from firmware_py.app.hil.controller_config import (
-    controller_config_data,
-    patch_config,
-    validate_controller_config,
-)
-from firmware_py.app.hil.mavproxy import (
-    mavproxy_args,
-    mavproxy_command,
-    wait_for_vehicle_heartbeat,
-)
-from firmware_py.app.hil.monitor import Monitor
-from firmware_py.app.hil.processes import (
-    RouterProcess,
-    SimTruth,
-    SimulatorProcess,
-    free_udp_port,
-    pose_of,
-)
 from firmware_py.app.hil.result import format_result
-from firmware_py.app.hil.run import build_scenario, run_hil
-from firmware_py.app.hil.simulator_command import kernel_can_unavailable, simulator_args
-from firmware_py.app.rendered import build_rendered_source
+from firmware_py.app.hil.run import run_hil
+from firmware_py.app.run import setup_logging
 from firmware_py.app.usage import UsageError
 from firmware_py.core.clock import MAX_TIME_SCALE
+from firmware_py.runtime.records import finite_json
 from hil_sim.cli_args import pose_deg
 from hil_sim.scenario import bundled_scenarios
-
-__all__ = [
-    "Monitor", "RouterProcess", "SimTruth", "SimulatorProcess", "UsageError",
-    "build_rendered_source", "build_scenario", "controller_config_data", "format_result",
-    "free_udp_port", "hil_main", "kernel_can_unavailable", "mavproxy_args",
-    "mavproxy_command", "patch_config", "pose_of", "register", "run_hil", "simulator_args",
-    "validate_controller_config", "wait_for_vehicle_heartbeat",
-]
 
 
 def hil_main(args) -> int:
     """The command: one run, its line (or JSON object) on stdout; the exit code."""
-    from firmware_py.app.run import setup_logging
-    from firmware_py.runtime.records import finite_json
-
     setup_logging("WARNING" if args.json else "INFO", journald=False)
     # python-can's socketcand client warns on every TCP read that splits a frame
     # ("Got incomplete message"): normal on loopback at these rates, and it buries progress

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import yaml
 
+from firmware_py.runtime.records import write_json_atomic
+
 #: (file in the work directory, name in the run record)
 RUN_FILES = (
     ("target_view.json", "target_view.json"),
@@ -27,8 +29,6 @@ def save_run_record(record_dir: Path, workdir: Path, sc, summary: dict,
     """Move the simulator's files of ``workdir`` into ``record_dir`` and write
     ``scenario.yaml`` and ``hil.json``; with the rendered camera (``rendered``:
     `firmware_py.app.rendered.make_rendered_source`'s result) also ``target_view_rendered.npz``."""
-    from firmware_py.runtime.records import write_json_atomic
-
     for name, dest in RUN_FILES:
         if (workdir / name).exists():
             shutil.move(str(workdir / name), str(record_dir / dest))

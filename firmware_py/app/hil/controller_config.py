@@ -7,7 +7,9 @@ from __future__ import annotations
 import copy
 from pathlib import Path
 
+from firmware_py.app.config import validate_config
 from firmware_py.app.usage import UsageError
+from firmware_py.core.schema import ConfigError, parse_yaml
 from firmware_py.data import data_file
 
 
@@ -23,8 +25,6 @@ def controller_config_data(sc, config_path: str | None) -> tuple[dict, str]:
     """(the controller's YAML as a mapping, where it came from): ``config_path``, the
     scenario's ``controller_config`` or the bundled ``hil-<transport>.yaml``; its
     ``transport.kind`` must be the scenario's transport."""
-    from firmware_py.core.schema import ConfigError, parse_yaml
-
     chosen = config_path or sc.controller_config
     source = Path(chosen) if chosen else data_file(f"hil-{sc.transport}.yaml")
     name = str(source)
@@ -79,9 +79,6 @@ def patch_config(data: dict, sc, *, bearing_port: int, mavlink_port: int | None 
 
 def validate_controller_config(data: dict, source: str):
     """`firmware_py.app.config.validate_config`, its problems as one `UsageError`."""
-    from firmware_py.app.config import validate_config
-    from firmware_py.core.schema import ConfigError
-
     try:
         return validate_config(data, source)
     except ConfigError as exc:

@@ -46,6 +46,7 @@ def wait_for_vehicle_heartbeat(port: int, system_id: int, timeout: float,
     """Listen on 127.0.0.1:``port`` (the controller's port, before the controller binds
     it) until a HEARTBEAT of ``system_id`` arrives: the route through MAVProxy works.
     False after ``timeout`` wall s or as soon as ``alive()`` is False."""
+    # here, not at the top: `tt1d hil` over CAN imports this module and loads no pymavlink
     from drivers.mavlink_protocol import ensure_mavlink2
 
     mavlink = ensure_mavlink2()

@@ -9,6 +9,7 @@ import threading
 import time
 
 from firmware_py.app.hil.faults import FaultSchedule
+from hil_sim.scenario import pose_error
 
 log = logging.getLogger("tt1d.hil")
 
@@ -73,7 +74,6 @@ class Monitor:
     def progress_text(self, t: float | None) -> str:
         pose = self.sim.truth.pose
         if pose is not None:
-            from hil_sim.scenario import pose_error
             d, h = pose_error(pose)
             where = f"true distance {d:6.3f} m  heading {h:+7.2f} deg"
         else:

@@ -12,7 +12,6 @@ Every wait is bounded (wall s); `kill` ends a process whatever state it is in.
 from __future__ import annotations
 
 import contextlib
-import math
 import signal
 import socket
 import subprocess
@@ -21,7 +20,7 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hil_sim.events import parse_event
+from hil_sim.events import event_pose, parse_event
 
 READY_TIMEOUT = 30.0      # wall s for the simulator (or the route through MAVProxy) to come up
 EXIT_TIMEOUT = 10.0       # wall s for the simulator to exit after SIGTERM
@@ -34,35 +33,12 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-def pose_of(report) -> tuple[float, float, float] | None:
-    """(x m, z m, phi rad) from a simulator report ({x, z, phi} or {pose: [x, z, phi]}),
-    None when it is malformed or not finite."""
-    try:
-        if isinstance(report, dict) and "x" in report:
-            pose = (report["x"], report["z"], report["phi"])
-        else:
-            pose = tuple(report["pose"])
-        pose = tuple(float(v) for v in pose)
-    except (KeyError, TypeError, ValueError, OverflowError):
-        return None
-    return pose if len(pose) == 3 and all(math.isfinite(v) for v in pose) else None
-
-
-def final_report(event: dict) -> dict:
-    """The simulator's ``exit`` event as one flat mapping: the CAN node's ``truth``
-    (the node snapshot) merged into the top level, the vehicle's fields as they are."""
-    truth = event.get("truth")
-    if not isinstance(truth, dict):
-        return dict(event)
-    return {**{k: v for k, v in event.items() if k != "truth"}, **truth}
-
-
 @dataclass
 class SimTruth:
     """What the simulator process reported (ground truth; never given to the loop)."""
 
     pose: tuple[float, float, float] | None = None   # last status pose (x m, z m, phi rad)
-    final: dict | None = None                         # the exit event (`final_report`)
+    final: dict | None = None                         # the exit event (the final report)
     ready: dict | None = None                         # the ready event
     events: list = field(default_factory=list)        # every other event (acks, faults, ...)
     statustext: list = field(default_factory=list)    # texts of the statustext events
@@ -129,13 +105,13 @@ class SimulatorProcess:
                 self.truth.ready = event
                 self._ready.set()
             elif name == "status":
-                pose = pose_of(event)
+                pose = event_pose(event)
                 if pose is None:
                     self.bad_lines += 1
                 else:
                     self.truth.pose = pose
             elif name == "exit":
-                self.truth.final = final_report(event)
+                self.truth.final = event
             else:
                 self.truth.events.append(event)
                 if name == "statustext":

@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import math
 
-from firmware_py.app.hil.processes import SimTruth, pose_of
+from firmware_py.app.hil.processes import SimTruth
+from hil_sim.events import event_pose
+from hil_sim.scenario import pose_error
 
 
 def final_truth(truth: SimTruth) -> tuple[tuple[float, float, float] | None, str | None]:
@@ -14,18 +16,15 @@ def final_truth(truth: SimTruth) -> tuple[tuple[float, float, float] | None, str
     event, else the last status event."""
     pose = source = None
     if truth.final is not None:
-        pose, source = pose_of(truth.final), "simulator final report"
+        pose, source = event_pose(truth.final), "simulator final report"
     if pose is None and truth.pose is not None:
-        pose = pose_of({"pose": truth.pose})
-        source = "simulator's last STATUS event (no usable final report)"
+        pose, source = truth.pose, "simulator's last status event (no usable final report)"
     return pose, source
 
 
 def verdict(sc, loop_result: str, pose) -> dict:
     """Position error (m), heading error (deg), the final pose (m, deg) and success: the
     loop ended ``done`` and ``pose`` is within the scenario's tolerances."""
-    from hil_sim.scenario import pose_error
-
     pos_err = head_err = None
     if pose is not None:
         pos_err, head_err = pose_error(pose)

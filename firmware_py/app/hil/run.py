@@ -43,6 +43,10 @@ from firmware_py.app.hil.result import final_truth, loop_summary, verdict
 from firmware_py.app.hil.simulator_command import kernel_can_unavailable, simulator_args
 from firmware_py.app.rendered import build_rendered_source
 from firmware_py.app.usage import UsageError
+from firmware_py.app.wiring import build_loop, make_clock
+from firmware_py.core.clock import ScaledClock
+from hil_sim.scenario import Scenario, ScenarioError, load_scenario
+from hil_sim.truth_udp import TruthPoseReceiver
 
 log = logging.getLogger("tt1d.hil")
 
@@ -54,8 +58,6 @@ class _RunError(Exception):
 def build_scenario(args):
     """The scenario of the command line: ``--scenario FILE`` (or the defaults) with the
     flags on top. Raises UsageError."""
-    from hil_sim.scenario import Scenario, ScenarioError, load_scenario
-
     try:
         sc = load_scenario(args.scenario) if args.scenario else Scenario()
         overrides = {
@@ -130,13 +132,16 @@ def plan_run(args) -> RunPlan:
 
 class HilRun:
     """The processes, the loop and the summary of one planned run, in a temporary work
-    directory; `close` releases everything whatever happened."""
+    directory; `close` releases everything whatever happened. ``clock``: simulated time
+    at the scenario's scale for the harness's own waits and stamps (the loop gets its
+    clock from `make_clock`)."""
 
     def __init__(self, plan: RunPlan, progress_stream=None):
         self.plan = plan
         self.sc = plan.sc
         self.progress_stream = progress_stream
         self.workdir = Path(tempfile.mkdtemp(prefix="tt1d-hil-"))
+        self.clock = ScaledClock(self.sc.time_scale)
         self.sim: SimulatorProcess | None = None
         self.router: RouterProcess | None = None
         self.vehicle_port: int | None = None
@@ -187,10 +192,9 @@ class HilRun:
                                                       state_dir=state_dir), self.workdir)
         truth_port = None
         if sc.camera == "rendered":
-            from hil_sim.truth_udp import TruthPoseReceiver
-
-            # a truth pose older than 0.5 simulated s: no image (time of this process)
-            self.receiver = TruthPoseReceiver("127.0.0.1", 0, timeout=0.5 / sc.time_scale)
+            # a truth pose older than 0.5 simulated s (arrival on this process's clock): no image
+            self.receiver = TruthPoseReceiver("127.0.0.1", 0, timeout=0.5,
+                                              clock=self.clock.now)
             truth_port = self.receiver.port
         self.sim = SimulatorProcess(simulator_args(
             sc, plan.cfg, self.workdir, bearing_port=plan.bearing_port,
@@ -219,8 +223,6 @@ class HilRun:
     def start_controller(self, ready: dict) -> None:
         """The controller's configuration with the simulator's real ports and the taught
         view (UsageError when invalid), then the loop (`build_loop`) on its clock."""
-        from firmware_py.app.wiring import build_loop, make_clock
-
         plan, sc = self.plan, self.sc
         can_port = ready.get("port") if sc.transport == "can" else None
         cfg = validate_controller_config(patch_config(
@@ -265,7 +267,7 @@ class HilRun:
         zero and stop, close the controller's transport, then end the simulator (its exit
         event is the final report) and MAVProxy; their exit codes."""
         if self.sim.alive() and self.sc.settle_time > 0:
-            time.sleep(self.sc.settle_time / self.sc.time_scale)
+            self.clock.sleep(self.sc.settle_time)
         self.built.transport.close()
         sim_code = self.sim.finish()
         router_code = self.router.kill() if self.router is not None else None

@@ -3,7 +3,7 @@ kernel SocketCAN can carry the bus here (`kernel_can_unavailable`).
 
 Durations and rates on these command lines are simulated (both simulators' clocks run
 ``time_scale`` times faster than the wall, docs/hil.md); the harness's wall-time figures
-are converted here.
+are converted here, by `firmware_py.core.clock.ScaledClock` at the scenario's scale.
 """
 
 from __future__ import annotations
@@ -13,7 +13,10 @@ from pathlib import Path
 
 import yaml
 
-STATUS_RATE_WALL = 2.0    # Hz of wall time: status events for the progress display
+from firmware_py.core.clock import ScaledClock
+from hil_sim.scenario import node_config
+
+STATUS_PERIOD_WALL = 0.5  # wall s between status events (progress display: 2 per wall s)
 LIFETIME_SLACK = 30.0     # wall s the simulator outlives the harness's own wall limit
 
 
@@ -25,13 +28,12 @@ def simulator_args(sc, cfg, workdir: Path, *, bearing_port: int, mavlink_port: i
     MAVLink vehicle sends (udpout) to ``vehicle_port`` (MAVProxy's master port when
     routed) or else straight to the controller's ``mavlink_port``. ``camera: rendered``:
     no bearing frames, the true pose goes to ``truth_port`` instead (`hil_sim.truth_udp`)."""
-    from hil_sim.scenario import node_config
-
     view = workdir / "target_view.json"
+    clock = ScaledClock(sc.time_scale)          # the simulator's: wall s <-> simulated s
     # bounded lifetime: the harness's wall limit plus the settle time and some slack
-    wall = sc.max_wall_time + sc.settle_time / sc.time_scale + LIFETIME_SLACK
-    timing = ["--status-rate", f"{STATUS_RATE_WALL / sc.time_scale:.6g}",
-              "--duration", f"{wall * sc.time_scale:.1f}"]
+    lifetime = clock.sim_seconds(sc.max_wall_time + LIFETIME_SLACK) + sc.settle_time
+    timing = ["--status-rate", f"{1.0 / clock.sim_seconds(STATUS_PERIOD_WALL):.6g}",
+              "--duration", f"{lifetime:.1f}"]
     rendered = sc.camera == "rendered"
     if rendered and truth_port is None:
         raise ValueError("camera: rendered needs the truth pose port")
