@@ -10,8 +10,26 @@ no simulator code and no OpenCV). Units: m, s, rad, deg where named.
 from __future__ import annotations
 
 import math
+from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+
+#: A start position nearer the target than this (m) is the target itself.
+START_CLEARANCE_M = 1e-3
+
+
+def check_start_pose(pose: tuple[float, float, float]) -> tuple[float, float, float]:
+    """A start pose (x m, z m, phi deg): finite and away from the target (the origin);
+    raises ValueError."""
+    if not all(math.isfinite(p) for p in pose):
+        raise ValueError("must be finite (x m, z m, phi deg)")
+    if math.hypot(pose[0], pose[1]) < START_CLEARANCE_M:
+        raise ValueError("the start position coincides with the target (the origin)")
+    return pose
+
+
+#: A simulated start pose (x m, z m, phi deg), checked by `check_start_pose`.
+StartPose = Annotated[tuple[float, float, float], AfterValidator(check_start_pose)]
 
 
 class WorldConfig(BaseModel):

@@ -35,7 +35,7 @@ from firmware_py.core.tensor import (
     normalize,
 )
 from firmware_py.core.views import form_triplets
-from hil_sim.config import PAPER_SCENE, PlantConfig, SensorConfig, WorldConfig
+from hil_sim.config import PAPER_SCENE, PlantConfig, SensorConfig, WorldConfig, check_start_pose
 from hil_sim.plant import Unicycle
 from hil_sim.sensor import BearingSensor
 from hil_sim.world import LandmarkWorld
@@ -226,10 +226,9 @@ def run(initial_pose, controller_config=None, config: SimulationConfig | None = 
         c1 = tuple(float(p) for p in initial_pose)
     except (TypeError, ValueError):
         raise ValueError(f"initial pose must be three numbers, got {initial_pose!r}") from None
-    if len(c1) != 3 or not all(math.isfinite(p) for p in c1):
-        raise ValueError(f"initial pose must be three finite numbers, got {initial_pose!r}")
-    if math.hypot(c1[0], c1[1]) < 1e-6:
-        raise ValueError("initial position coincides with the target")
+    if len(c1) != 3:
+        raise ValueError(f"initial pose must be three numbers, got {initial_pose!r}")
+    check_start_pose(c1)
     if controller is None:
         if controller_config is None:
             controller_config = ControllerConfig()

@@ -25,7 +25,7 @@ from importlib.resources import as_file
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from firmware_py.core.angles import wrap
 from firmware_py.core.clock import TimeScale
@@ -37,6 +37,7 @@ from hil_sim.config import (
     RenderConfig,
     SceneConfig,
     SensorConfig,
+    StartPose,
     WorldConfig,
 )
 from hil_sim.odrive_axis import AxisConfig
@@ -119,7 +120,7 @@ class Scenario(BaseModel):
 
     name: str = "room"
     transport: Literal["can", "mavlink"] = "can"
-    initial: tuple[float, float, float] = (-0.55, -1.35, -35.0)
+    initial: StartPose = (-0.55, -1.35, -35.0)
     seed: int = Field(default=0, ge=0, le=2**32 - 1)
     world: WorldConfig = ROOM_SCENE
     sensor: SensorConfig = SensorConfig(noise_deg=0.1, outlier_ratio=0.1)
@@ -140,15 +141,6 @@ class Scenario(BaseModel):
     settle_time: float = Field(default=0.5, ge=0.0, le=10.0)
     max_wall_time: float = Field(default=120.0, gt=0.0, le=3600.0)
     inject: Injection = Injection()
-
-    @field_validator("initial")
-    @classmethod
-    def _initial(cls, v):
-        if not all(math.isfinite(p) for p in v):
-            raise ValueError("initial must be finite (x m, z m, phi deg)")
-        if math.hypot(v[0], v[1]) < 1e-3:
-            raise ValueError("initial position coincides with the target (the origin)")
-        return v
 
     @model_validator(mode="after")
     def _transport_specific(self) -> "Scenario":

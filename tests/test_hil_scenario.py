@@ -55,9 +55,9 @@ def test_bundled_scenarios_load_and_room_is_the_embedded_default():
 
 @pytest.mark.parametrize("text, expect", [
     ("wrld: {}\n", "wrld: unknown key"),
-    ("initial: [0, 0, 10]\n", "initial: initial position coincides with the target"),
+    ("initial: [0, 0, 10]\n", "initial: the start position coincides with the target"),
     ("initial: [1, 2]\n", "initial[2]: value is missing"),
-    ("initial: [1, .nan, 0]\n", "initial: initial must be finite"),
+    ("initial: [1, .nan, 0]\n", "initial: must be finite (x m, z m, phi deg)"),
     ("time_scale: 0\n", "time_scale: input should be greater than 0"),
     ("time_scale: 500\n", "time_scale: input should be less than or equal to 100"),
     ("sensor: {outlier_ratio: 1.0}\n", "sensor.outlier_ratio: input should be less than 1"),

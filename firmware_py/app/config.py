@@ -25,11 +25,10 @@ cross-section inconsistencies. ``tt1d`` exits with code 2 on any of them.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Annotated, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 from drivers.config import (
     BearingUdpConfig,
@@ -52,6 +51,7 @@ from hil_sim.config import (
     RenderConfig,
     SceneConfig,
     SensorConfig,
+    StartPose,
     WorldConfig,
 )
 
@@ -77,7 +77,7 @@ class SimTransport(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     kind: Literal["sim"] = "sim"
-    initial_pose: tuple[float, float, float] = (-0.55, -1.35, -35.0)
+    initial_pose: StartPose = (-0.55, -1.35, -35.0)
     seed: int = Field(default=0, ge=0)
     world: WorldConfig = ROOM_SCENE
     sensor: SensorConfig = SensorConfig(noise_deg=0.1, outlier_ratio=0.1)
@@ -86,15 +86,6 @@ class SimTransport(BaseModel):
     frame_latency: float = Field(default=0.0, ge=0.0, le=1.0)
     tensor: Literal["bearings", "metric"] = "bearings"
     arm_polls: int = Field(default=3, ge=1, le=10_000)
-
-    @field_validator("initial_pose")
-    @classmethod
-    def _finite_pose(cls, v):
-        if not all(math.isfinite(p) for p in v):
-            raise ValueError("initial_pose must be finite (x m, z m, phi deg)")
-        if math.hypot(v[0], v[1]) < 1e-6:
-            raise ValueError("initial_pose coincides with the target (the origin)")
-        return v
 
 
 class CanTransport(BaseModel):

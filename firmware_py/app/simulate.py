@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 
 from pydantic import BaseModel, ValidationError
@@ -26,16 +25,17 @@ from firmware_py.core.control import ControllerConfig
 from firmware_py.core.schema import ConfigError, read_yaml, validate
 from firmware_py.core.tensor import EstimationConfig
 from hil_sim.cli_args import BadArgument, count, non_negative, parse_pose, positive, ratio, seed
-from hil_sim.config import PlantConfig
+from hil_sim.config import PlantConfig, check_start_pose
 from hil_sim.offline import SimulationConfig, SimulationResult, run
 
 
 def pose_arg(text: str) -> tuple[float, float, float]:
     """`parse_pose` (x m, z m, phi rad) away from the target (the origin)."""
     pose = parse_pose(text)
-    if math.hypot(pose[0], pose[1]) < 1e-6:
-        raise BadArgument(f"initial position {text!r} coincides with the target (the origin)")
-    return pose
+    try:
+        return check_start_pose(pose)
+    except ValueError as exc:
+        raise BadArgument(f"initial pose {text!r}: {exc}") from None
 
 
 # ------------------------------------------------------------------ configuration
