@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_py.core.angles import wrap
+from firmware_py.core.kinematics import clamp, slew
 from hil_sim.config import PlantConfig
 
 
@@ -109,16 +110,8 @@ class Unicycle:
     def limit(self, v: float, w: float, dt: float) -> tuple[float, float]:
         """The inputs actually applied for a command (v, w) over the next dt s."""
         c = self.config
-        if c.max_velocity is not None:
-            v = min(max(v, -c.max_velocity), c.max_velocity)
-        if c.max_angular_velocity is not None:
-            w = min(max(w, -c.max_angular_velocity), c.max_angular_velocity)
-        if c.max_acceleration is not None:
-            dv = c.max_acceleration * dt
-            v = min(max(v, self.v - dv), self.v + dv)
-        if c.max_angular_acceleration is not None:
-            dw = c.max_angular_acceleration * dt
-            w = min(max(w, self.w - dw), self.w + dw)
+        v = slew(clamp(v, c.max_velocity), self.v, c.max_acceleration, dt)
+        w = slew(clamp(w, c.max_angular_velocity), self.w, c.max_angular_acceleration, dt)
         return v, w
 
     def step(self, v: float, w: float, dt: float) -> tuple[float, float, float]:

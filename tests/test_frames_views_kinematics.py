@@ -67,3 +67,13 @@ def test_wheel_speeds_of_pure_motions():
 def test_body_velocity_inverts_wheel_speeds(v, w, r, track, gear):
     back = body_velocity(*wheel_speeds(v, w, r, track, gear), r, track, gear)
     assert back == pytest.approx((v, w), abs=1e-9)
+
+
+def test_velocity_and_acceleration_limits():
+    from firmware_py.core.kinematics import clamp, slew
+
+    assert clamp(2.0, 1.5) == 1.5 and clamp(-2.0, 1.5) == -1.5 and clamp(0.3, 1.5) == 0.3
+    assert clamp(7.0, None) == 7.0
+    assert slew(1.0, 0.0, 2.0, 0.1) == pytest.approx(0.2)
+    assert slew(-1.0, 0.0, 2.0, 0.1) == pytest.approx(-0.2)
+    assert slew(0.05, 0.0, 2.0, 0.1) == 0.05 and slew(1.0, 0.0, None, 0.1) == 1.0

@@ -1,5 +1,6 @@
-"""Differential-drive kinematics: body velocity <-> wheel speeds. The single home of
-these unit conversions (m/s, rad/s <-> wheel rev/s at the motor, through the gear).
+"""Differential-drive kinematics: body velocity <-> wheel speeds (the single home of
+these unit conversions: m/s, rad/s <-> wheel rev/s at the motor, through the gear) and
+the velocity and acceleration limits shared by the supervisor and the simulated plant.
 
 Conventions: v along the body forward axis (m/s), w counter-clockwise seen from above
 (rad/s, the paper's phi' = w), track = wheel separation (m), radius = wheel radius (m),
@@ -24,3 +25,17 @@ def body_velocity(left: float, right: float, radius: float, track: float,
     k = 2.0 * math.pi * radius / gear_ratio
     vl, vr = left * k, right * k
     return 0.5 * (vl + vr), (vr - vl) / track
+
+
+def clamp(x: float, limit: float | None) -> float:
+    """x limited to [-limit, limit] (None: unlimited); a velocity limit."""
+    return x if limit is None else min(max(x, -limit), limit)
+
+
+def slew(x: float, previous: float, max_rate: float | None, dt: float) -> float:
+    """x moved at most ``max_rate * dt`` away from ``previous`` (None: unlimited); an
+    acceleration limit over dt s."""
+    if max_rate is None:
+        return x
+    step = max_rate * dt
+    return min(max(x, previous - step), previous + step)

@@ -55,7 +55,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from drivers.base import BaseFeedback
 from firmware_py.core.control import Controller, ControlResult
-from firmware_py.core.kinematics import wheel_speeds
+from firmware_py.core.kinematics import clamp, slew, wheel_speeds
 from firmware_py.core.robot import RobotConfig
 from firmware_py.core.tensor import TensorEstimate
 from firmware_py.runtime.phases import Phase
@@ -126,10 +126,6 @@ def estimate_usable(estimate: TensorEstimate | None, phase: Phase,
     if not estimate.trustworthy and phase is not Phase.BOOTSTRAP:
         return False, "estimate untrustworthy"
     return True, ""
-
-
-def _clamp(x: float, lim: float | None) -> float:
-    return x if lim is None else min(max(x, -lim), lim)
 
 
 class Supervisor:
@@ -268,7 +264,7 @@ class Supervisor:
         if not (math.isfinite(v_cmd) and math.isfinite(w_cmd)):
             return self.zero(now, "controller output not finite")
         lin, ang = self.robot.linear.x, self.robot.angular.z
-        v, w = _clamp(v_cmd, lin.max_velocity), _clamp(w_cmd, ang.max_velocity)
+        v, w = clamp(v_cmd, lin.max_velocity), clamp(w_cmd, ang.max_velocity)
         if self.robot.max_wheel_speed is not None:
             r = self.robot
             left, right = wheel_speeds(v, w, r.wheel_radius, r.wheel_separation, r.gear_ratio)
@@ -277,11 +273,7 @@ class Supervisor:
                 k = r.max_wheel_speed / peak
                 v, w = v * k, w * k
         dt = 0.0 if self._last_t is None else max(0.0, now - self._last_t)
-        if lin.max_acceleration is not None:
-            dv = lin.max_acceleration * dt
-            v = min(max(v, self._v - dv), self._v + dv)
-        if ang.max_acceleration is not None:
-            dw = ang.max_acceleration * dt
-            w = min(max(w, self._w - dw), self._w + dw)
+        v = slew(v, self._v, lin.max_acceleration, dt)
+        w = slew(w, self._w, ang.max_acceleration, dt)
         self._v, self._w, self._last_t = v, w, float(now)
         return Command(v, w, v_cmd, w_cmd, limited=(v != v_cmd or w != w_cmd))
