@@ -13,7 +13,9 @@ from __future__ import annotations
 import math
 from typing import Annotated
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, Field, model_validator
+
+from firmware_py.core.schema import STRICT
 
 #: A start position nearer the target than this (m) is the target itself.
 START_CLEARANCE_M = 1e-3
@@ -41,7 +43,7 @@ class WorldConfig(BaseModel):
     clearance:  minimum distance of a landmark from the robot's path, m.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     landmarks: int = Field(default=100, ge=1, le=100_000)
     min_radius: float = Field(default=10.0, ge=0.0)
@@ -74,7 +76,7 @@ class SensorConfig(BaseModel):
     min_range:      landmarks nearer than this are not seen, m.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     noise_deg: float = Field(default=0.0, ge=0.0, le=180.0)
     outlier_ratio: float = Field(default=0.0, ge=0.0, lt=1.0)
@@ -93,7 +95,7 @@ class PlantConfig(BaseModel):
     max_angular_acceleration: |dw/dt| limit, rad/s^2.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     max_velocity: float | None = Field(default=None, gt=0.0)
     max_angular_velocity: float | None = Field(default=None, gt=0.0)
@@ -108,7 +110,7 @@ class HomeConfig(BaseModel):
     altitude:            m above mean sea level (taken as the ellipsoid height).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     latitude: float = Field(default=-35.363261, ge=-90.0, le=90.0)
     longitude: float = Field(default=149.165230, ge=-180.0, le=180.0)
@@ -133,7 +135,7 @@ class RenderConfig(BaseModel):
                     on this machine, so real-time HIL runs want <= 10 Hz.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     camera_height: float = Field(0.4, gt=0.0, le=10.0)
     elevation_min: float = Field(math.radians(-20.0), gt=-math.pi / 2, lt=math.pi / 2)
@@ -160,7 +162,7 @@ class SceneConfig(BaseModel):
                 target (the origin), m. height: of walls and posts, m.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     seed: int = Field(1, ge=0)
     half_size: float = Field(6.0, gt=1.0, le=100.0)

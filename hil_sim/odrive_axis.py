@@ -26,9 +26,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
 from drivers.cansimple import AxisState, ControlMode, InputMode, protocol
+from firmware_py.core.schema import STRICT
 
 
 @dataclass(frozen=True)
@@ -69,7 +70,7 @@ class AxisConfig(BaseModel):
     vel_noise:        rev/s, standard deviation of the velocity estimate noise.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     vel_ramp_rate: float = Field(default=20.0, gt=0.0)
     vel_limit: float = Field(default=30.0, gt=0.0)

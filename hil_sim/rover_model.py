@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, Field, field_validator
 
 from drivers.config import MavlinkTransportConfig
 from drivers.mavlink_protocol import (
@@ -26,6 +26,7 @@ from drivers.mavlink_protocol import (
     rover_base_mode,
     rover_system_status,
 )
+from firmware_py.core.schema import STRICT
 from hil_sim.config import HomeConfig, PlantConfig
 from hil_sim.events import truth_fields
 from hil_sim.plant import Unicycle
@@ -78,7 +79,7 @@ class MavlinkVehicleConfig(BaseModel):
     plant:               limits of the base (speed, turn rate, accelerations).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     connection: str = "udpout:127.0.0.1:14550"
     gcs_connections: list[str] = Field(default_factory=list, max_length=4)

@@ -25,11 +25,11 @@ from importlib.resources import as_file
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, Field, model_validator
 
 from firmware_py.core.angles import wrap
 from firmware_py.core.clock import TimeScale
-from firmware_py.core.schema import ConfigError, read_yaml, validate
+from firmware_py.core.schema import STRICT, ConfigError, SafePath, read_yaml, validate
 from firmware_py.data import bundled_names, bundled_yaml, data_file
 from hil_sim.config import (
     ROOM_SCENE,
@@ -66,7 +66,7 @@ class Injection(BaseModel):
     refuse_arm:         every arm request FAILS, like a failed pre-arm check (MAVLink only).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     kill_simulator_at: float | None = Field(default=None, ge=0.0)
     stop_heartbeats_at: float | None = Field(default=None, ge=0.0)
@@ -116,7 +116,7 @@ class Scenario(BaseModel):
     inject:            fault injection (`Injection`).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     name: str = "room"
     transport: Literal["can", "mavlink"] = "can"
@@ -135,7 +135,7 @@ class Scenario(BaseModel):
     scene: SceneConfig = SceneConfig()
     render: RenderConfig = RenderConfig()
     mavproxy: bool = False
-    controller_config: str | None = None
+    controller_config: SafePath | None = None
     position_tolerance: float = Field(default=POSITION_TOLERANCE_M, gt=0.0)
     heading_tolerance: float = Field(default=HEADING_TOLERANCE_DEG, gt=0.0)
     settle_time: float = Field(default=0.5, ge=0.0, le=10.0)

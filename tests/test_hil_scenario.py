@@ -57,7 +57,7 @@ def test_bundled_scenarios_load_and_room_is_the_embedded_default():
     ("wrld: {}\n", "wrld: unknown key"),
     ("initial: [0, 0, 10]\n", "initial: the start position coincides with the target"),
     ("initial: [1, 2]\n", "initial[2]: value is missing"),
-    ("initial: [1, .nan, 0]\n", "initial: must be finite (x m, z m, phi deg)"),
+    ("initial: [1, .nan, 0]\n", "initial[1]: input should be a finite number"),
     ("time_scale: 0\n", "time_scale: input should be greater than 0"),
     ("time_scale: 500\n", "time_scale: input should be less than or equal to 100"),
     ("sensor: {outlier_ratio: 1.0}\n", "sensor.outlier_ratio: input should be less than 1"),
@@ -253,14 +253,14 @@ def test_truth_pose_stream_round_trip_bad_packets_order_and_timeout():
             raw.sendto(packet, ("127.0.0.1", rx.port))
         tx.send(1.0, (0.1, -1.0, 0.2))
         tx.send(1.01, (0.2, -0.9, 0.3))
-        raw.sendto(encode_pose(0, 0.5, (9.0, 9.0, 9.0)), ("127.0.0.1", rx.port))  # older
+        raw.sendto(encode_pose(0, 0.5, (9.0, 9.0, 9.0)), ("127.0.0.1", rx.port))  # foreign
         deadline = time.monotonic() + 2.0
-        while rx.counters["poses"] + rx.counters["stale"] + rx.counters["bad"] < 8 and \
+        while rx.counters["poses"] + rx.counters["foreign_sender"] + rx.counters["bad"] < 8 and \
                 time.monotonic() < deadline:
             rx.pose()
             time.sleep(0.005)
-        assert rx.pose() == (0.2, -0.9, 0.3)         # the newest, not the stale one
-        assert rx.counters["poses"] == 2 and rx.counters["stale"] == 1
+        assert rx.pose() == (0.2, -0.9, 0.3)         # the newest, not the foreign one
+        assert rx.counters["poses"] == 2 and rx.counters["foreign_sender"] == 1
         assert rx.counters["bad"] == 5 and rx.counters["bad_magic"] == 1
         now[0] = 0.6                                 # silence for > timeout: no pose
         assert rx.pose() is None

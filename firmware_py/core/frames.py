@@ -47,7 +47,7 @@ class BearingFrame:
         try:
             ids_arr = np.asarray(ids, dtype=np.int64).reshape(-1)
             brg = np.asarray(bearings, dtype=np.float64).reshape(-1)
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:
             raise BadFrameError(f"bearing frame is not numeric: {exc}") from None
         if ids_arr.shape != brg.shape:
             raise BadFrameError(

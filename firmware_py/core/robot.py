@@ -8,7 +8,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
+
+from firmware_py.core.schema import STRICT
 
 
 class AxisLimits(BaseModel):
@@ -19,19 +21,19 @@ class AxisLimits(BaseModel):
                       (safety stops to zero are immediate).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     max_velocity: float | None = Field(default=None, gt=0.0)
     max_acceleration: float | None = Field(default=None, gt=0.0)
 
 
 class LinearLimits(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
     x: AxisLimits = AxisLimits(max_velocity=0.5, max_acceleration=1.0)
 
 
 class AngularLimits(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
     z: AxisLimits = AxisLimits(max_velocity=1.5, max_acceleration=3.0)
 
 
@@ -48,7 +50,7 @@ class RobotConfig(BaseModel):
     linear, angular:        `AxisLimits` for v (linear.x) and w (angular.z).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     wheel_radius: float = Field(default=0.0825, gt=0.0, le=5.0)
     wheel_separation: float = Field(default=0.38, gt=0.0, le=20.0)

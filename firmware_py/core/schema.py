@@ -11,7 +11,10 @@ configuration, HIL scenarios, simulation sections).
 * `validate`: mapping -> pydantic model, or `ConfigError` with one line per problem,
   each naming the key path (``robot.wheel_radius: must be > 0 (got -0.1)``), unknown
   keys with the closest known key, the tag of a discriminated union (a ``kind`` key)
-  checked against its allowed values.
+  checked against its allowed values, a NUL character in any string.
+* `STRICT`: the pydantic config of every model of those files (unknown keys refused,
+  every float finite, strings at most `MAX_STRING_CHARS`); `SafePath`: the type of
+  every path field (`check_path`: no NUL, bounded length). docs/fuzzing.md.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from pathlib import Path
 from typing import Annotated, Union
 
 import yaml
-from pydantic import BaseModel, ValidationError
+from pydantic import AfterValidator, BaseModel, ConfigDict, ValidationError
 
 
 class ConfigError(Exception):
@@ -33,6 +36,41 @@ class ConfigError(Exception):
         self.source = str(source)
         self.problems = list(problems)
         super().__init__("\n".join(f"{self.source}: {p}" for p in self.problems))
+
+
+# ----------------------------------------------------------------------------- models
+MAX_STRING_CHARS = 4096
+"""Longest string any field of a tt1d file accepts, characters."""
+MAX_PATH_BYTES = 4095
+"""Longest path accepted, bytes of UTF-8 (Linux PATH_MAX less the terminating NUL)."""
+MAX_NAME_BYTES = 255
+"""Longest component of a path accepted, bytes of UTF-8 (Linux NAME_MAX)."""
+
+STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, str_max_length=MAX_STRING_CHARS)
+"""The pydantic config of every model of a file tt1d reads: unknown keys are errors,
+every float is finite (``.inf`` and ``.nan`` are refused; "no limit" is spelled None),
+every string is bounded."""
+
+
+def check_path(value: str) -> str:
+    """A path from a file tt1d reads: not empty, no NUL (the OS would refuse it, and
+    `pathlib.Path.exists` then answers False for ever), at most `MAX_PATH_BYTES` in all and
+    `MAX_NAME_BYTES` per component; raises ValueError."""
+    if not value:
+        raise ValueError("a path cannot be empty")
+    if "\0" in value:
+        raise ValueError("a path cannot contain a NUL character")
+    size = len(value.encode("utf-8", "surrogatepass"))
+    if size > MAX_PATH_BYTES:
+        raise ValueError(f"a path is at most {MAX_PATH_BYTES} bytes long ({size} bytes)")
+    if any(len(part.encode("utf-8", "surrogatepass")) > MAX_NAME_BYTES
+           for part in value.split("/")):
+        raise ValueError(f"a path component is at most {MAX_NAME_BYTES} bytes long")
+    return value
+
+
+#: The type of every path field (`check_path`).
+SafePath = Annotated[str, AfterValidator(check_path)]
 
 
 # ----------------------------------------------------------------------------- YAML
@@ -194,17 +232,37 @@ def _tags(annotation) -> tuple[str, ...]:
     return tuple(t for m in _union_models(annotation) for t in _tag_of(m))
 
 
+def _members(annotation) -> list:
+    """The alternatives of a union annotation other than None (Annotated unwrapped);
+    [annotation] when it is not a union."""
+    if typing.get_origin(annotation) is Annotated:
+        return _members(typing.get_args(annotation)[0])
+    if typing.get_origin(annotation) in (Union, types.UnionType):
+        return [m for a in typing.get_args(annotation) if a is not type(None)
+                for m in _members(a)]
+    return [annotation]
+
+
+def _type_name(annotation) -> str:
+    names = {int: "an integer", float: "a number", str: "a string", bool: "true or false"}
+    if typing.get_origin(annotation) is Annotated:
+        return _type_name(typing.get_args(annotation)[0])
+    return names.get(annotation, getattr(annotation, "__name__", str(annotation)))
+
+
 def _display_loc(root: type[BaseModel], loc: tuple):
-    """Key path for display (union tags dropped), the model owning the last key and the
-    annotation of the last field."""
+    """Key path for display (union tags dropped), the model owning the last key, the
+    annotation of the last field and whether the error is one alternative's of a plain
+    union (``int | str``: pydantic adds the alternative's name to the path)."""
     out: list = []
     model: type[BaseModel] | None = root
     owner, annotation = root, None
+    member = False
     i = 0
     while i < len(loc):
         part = loc[i]
         out.append(part)
-        owner, annotation = model, None
+        owner, annotation, member = model, None, False
         if model is not None and isinstance(part, str) and part in model.model_fields:
             annotation = model.model_fields[part].annotation
             models = _union_models(annotation)
@@ -213,12 +271,15 @@ def _display_loc(root: type[BaseModel], loc: tuple):
             if tags and nxt in tags:
                 model = next(m for m in models if nxt in _tag_of(m))
                 i += 1  # the discriminator element pydantic adds
+            elif not tags and len(_members(annotation)) > 1 and isinstance(nxt, str):
+                model, member = None, True
+                i += 1  # the alternative's name pydantic adds
             else:
                 model = models[0] if len(models) == 1 else None
         else:
             model = None
         i += 1
-    return out, owner, annotation
+    return out, owner, annotation, member
 
 
 def _fmt_path(parts: list) -> str:
@@ -235,11 +296,18 @@ def _short(value) -> str:
 
 def format_errors(exc: ValidationError, root: type[BaseModel]) -> list[str]:
     """One readable line per pydantic error of validating ``root``, naming the key path."""
-    lines = []
+    lines: list[str] = []
+    alternatives: dict[str, list] = {}  # path -> its errors, one per alternative of a union
     for err in exc.errors(include_url=False):
-        parts, owner, annotation = _display_loc(root, tuple(err["loc"]))
+        parts, owner, annotation, member = _display_loc(root, tuple(err["loc"]))
         path = _fmt_path(parts)
         kind = err["type"]
+        if member:
+            if path not in alternatives:
+                lines.append(path)  # placeholder, keeps the order
+                alternatives[path] = [annotation]
+            alternatives[path].append(err)
+            continue
         tags = ", ".join(_tags(annotation)) if annotation is not None else ""
         if kind == "extra_forbidden":
             key = parts[-1] if parts else "?"
@@ -260,22 +328,65 @@ def format_errors(exc: ValidationError, root: type[BaseModel]) -> list[str]:
         elif kind == "union_tag_not_found":
             lines.append(f"{path}.kind: required key is missing (one of {tags})")
         else:
-            msg = err["msg"]
-            for prefix in ("Value error, ", "Assertion failed, "):
-                msg = msg[len(prefix):] if msg.startswith(prefix) else msg
-            msg = msg[0].lower() + msg[1:] if msg else msg
-            lines.append(f"{path}: {msg} (got {_short(err.get('input'))})")
-    return lines
+            lines.append(_message(path, err))
+    return [_one_of(line, *alternatives[line]) if line in alternatives else line
+            for line in lines]
+
+
+def _one_of(path: str, annotation, *errors) -> str:
+    """One line for a value no alternative of a plain union accepts: the error of an
+    alternative whose type the value has (a NUL in a path), else the types allowed."""
+    fitting = [e for e in errors if not e["type"].endswith(("_type", "_parsing"))]
+    if fitting:
+        return _message(path, fitting[0])
+    names = " or ".join(_type_name(a) for a in _members(annotation))
+    return f"{path}: must be {names} (got {_short(errors[0].get('input'))})"
+
+
+def _message(path: str, err) -> str:
+    msg = err["msg"]
+    for prefix in ("Value error, ", "Assertion failed, "):
+        msg = msg[len(prefix):] if msg.startswith(prefix) else msg
+    msg = msg[0].lower() + msg[1:] if msg else msg
+    return f"{path}: {msg} (got {_short(err.get('input'))})"
 
 
 M = typing.TypeVar("M", bound=BaseModel)
 
 
+def nul_problems(data, path: tuple = ()) -> list[str]:
+    """One line per string (key or value) holding a NUL character, naming its key path:
+    no tt1d file has a use for one, and the OS refuses it in names, paths and hosts."""
+    found = []
+    stack = [(path, data)]
+    while stack:
+        where, node = stack.pop()
+        if isinstance(node, str) and "\0" in node:
+            found.append(f"{_fmt_path(list(where))}: a NUL character is not allowed "
+                         f"(got {_short(node)})")
+        elif isinstance(node, dict):
+            for key, value in node.items():
+                if isinstance(key, str) and "\0" in key:
+                    found.append(f"{_fmt_path(list(where))}: a key holds a NUL character "
+                                 f"(got {_short(key)})")
+                stack.append(((*where, key), value))
+        elif isinstance(node, (list, tuple)):
+            stack.extend(((*where, i), v) for i, v in enumerate(node))
+    return sorted(found)
+
+
 def validate(model: type[M], data, source: str, error: type[ConfigError] = ConfigError) -> M:
-    """Mapping -> ``model``, or ``error`` (a ConfigError) listing every problem."""
+    """Mapping -> ``model``, or ``error`` (a ConfigError) listing every problem (a NUL in
+    any string is one: `nul_problems`)."""
     if not isinstance(data, dict):
         raise error(source, [f"(top level): must be a mapping, got {type(data).__name__}"])
+    nul = nul_problems(data)
     try:
-        return model.model_validate(data)
+        out = model.model_validate(data)
     except ValidationError as exc:
-        raise error(source, format_errors(exc, model)) from None
+        where = {line.split(": ", 1)[0] for line in nul}
+        raise error(source, nul + [line for line in format_errors(exc, model)
+                                   if line.split(": ", 1)[0] not in where]) from None
+    if nul:
+        raise error(source, nul)
+    return out

@@ -17,9 +17,10 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
 from firmware_py.core import tensor_kernels as _kernels
+from firmware_py.core.schema import STRICT
 from firmware_py.core.tensor_kernels import TensorWorkspace
 
 #: Flattened index of each named element, e.g. IDX["121"] == 2.
@@ -161,7 +162,7 @@ class TensorEstimate:
 class EstimationConfig(BaseModel):
     """Robust estimation of the tensor from bearing triplets (config section `estimation`)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     method: Literal["calibrated", "uncalibrated"] = "calibrated"
     """calibrated: 6-D subspace of the two extra constraints, 5-triplet samples;

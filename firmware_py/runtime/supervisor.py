@@ -51,12 +51,13 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
 from drivers.base import BaseFeedback
 from firmware_py.core.control import Controller, ControlResult
 from firmware_py.core.kinematics import clamp, slew, wheel_speeds
 from firmware_py.core.robot import RobotConfig
+from firmware_py.core.schema import STRICT, SafePath
 from firmware_py.core.tensor import TensorEstimate
 from firmware_py.runtime.phases import Phase
 
@@ -77,7 +78,7 @@ class SupervisorConfig(BaseModel):
     estop_file:         e-stop while this file exists (None: no file input).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     min_inliers: int = Field(default=8, ge=5)
     estimate_timeout: float = Field(default=1.0, ge=0.0)
@@ -86,7 +87,7 @@ class SupervisorConfig(BaseModel):
     max_run_time: float | None = Field(default=600.0, gt=0.0)
     max_hold_time: float | None = Field(default=30.0, gt=0.0)
     hold_recovery_time: float = Field(default=0.5, ge=0.0)
-    estop_file: str | None = None
+    estop_file: SafePath | None = None
 
 
 # ----------------------------------------------------------------------------- verdicts

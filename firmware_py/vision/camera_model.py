@@ -28,9 +28,10 @@ import math
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, Field, model_validator
 
 from firmware_py.core.angles import wrap_array
+from firmware_py.core.schema import STRICT
 
 
 class CameraConfig(BaseModel):
@@ -51,7 +52,7 @@ class CameraConfig(BaseModel):
     row_min, row_max: panorama: usable rows, px.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     width: int = Field(640, ge=16, le=16384)
     height: int = Field(480, ge=16, le=16384)

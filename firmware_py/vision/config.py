@@ -6,7 +6,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
+
+from firmware_py.core.schema import STRICT
 
 
 class FrontendConfig(BaseModel):
@@ -52,7 +54,7 @@ class FrontendConfig(BaseModel):
     lk_max_fb_error: forward-backward tracking error limit, px.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     detector: Literal["orb", "akaze", "sift"] = "orb"
     max_features: int = Field(1000, ge=10, le=100_000)

@@ -29,7 +29,10 @@ so `firmware_py.core.views.form_triplets` joins views on them.
 Loading checks everything: a wrong format, a newer version, missing members,
 inconsistent shapes, non-finite values, bearings that do not follow from the stored
 calibration, or (given the current camera) a calibration that differs, each raise a
-`TargetViewError` that says what is wrong.
+`TargetViewError` that says what is wrong. Files are outside data: an archive larger
+than `MAX_FILE_BYTES` or expanding to more than `MAX_EXPANDED_BYTES`, a corrupt or
+encrypted member, a header of the wrong types, and a JSON view over `MAX_FILE_BYTES`,
+nested too deep or with non-integer ids are `TargetViewError`s too (docs/fuzzing.md).
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ import json
 import os
 import tempfile
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -53,6 +57,13 @@ FORMAT_VERSION = 1
 DETECTORS = ("orb", "akaze", "sift")
 _MEMBERS = ("header", "uv", "size", "angle", "response", "octave", "descriptors",
             "bearings", "image")
+#: Largest target view file read, bytes (a taught 640x480 view is about 0.4 MB).
+MAX_FILE_BYTES = 64 << 20
+#: Most bytes the members of an archive may expand to (a 16384 px square image: 256 MiB).
+MAX_EXPANDED_BYTES = 320 << 20
+#: What reading a damaged archive raises (zlib, zipfile, numpy's format reader).
+_READ_ERRORS = (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError, zlib.error,
+                NotImplementedError, RuntimeError, OverflowError, MemoryError)
 
 
 class TargetViewError(ValueError):
@@ -136,7 +147,11 @@ class TargetView:
         """Read and check a target file; with `camera`, also check its calibration."""
         path = Path(path)
         try:
+            _check_archive(path)
             with np.load(path, allow_pickle=False) as z:
+                if not isinstance(z, np.lib.npyio.NpzFile):
+                    raise TargetViewError(f"{path}: not a target view file (not an .npz "
+                                          "archive)")
                 missing = [m for m in _MEMBERS if m not in z.files]
                 if missing:
                     raise TargetViewError(f"{path}: not a target view file (missing "
@@ -146,14 +161,19 @@ class TargetView:
             raise
         except FileNotFoundError:
             raise TargetViewError(f"{path}: no such target view file") from None
-        except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
-            raise TargetViewError(f"{path}: corrupt target view file ({exc})") from None
+        except _READ_ERRORS as exc:
+            raise TargetViewError(f"{path}: corrupt target view file "
+                                  f"({type(exc).__name__}: {_short(exc)})") from None
         try:
-            header = json.loads(bytes(data["header"]).decode())
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise TargetViewError(f"{path}: corrupt target view header ({exc})") from None
+            header = json.loads(np.ascontiguousarray(data["header"]).tobytes().decode())
+        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+            raise TargetViewError(f"{path}: corrupt target view header "
+                                  f"({type(exc).__name__}: {_short(exc)})") from None
         if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
             raise TargetViewError(f"{path}: not a {FORMAT_NAME} file")
+        problem = _header_problem(header)
+        if problem:
+            raise TargetViewError(f"{path}: target view header: {problem}")
         version = header.get("version")
         if not isinstance(version, int) or version < 1 or version > FORMAT_VERSION:
             raise TargetViewError(f"{path}: target view format version {version!r} is not "
@@ -172,12 +192,54 @@ class TargetView:
                 stability=dict(header.get("stability") or {}))
         except TargetViewError as exc:
             raise TargetViewError(f"{path}: {exc}") from None
+        except (ValueError, TypeError, OverflowError) as exc:  # members of unusable dtypes
+            raise TargetViewError(f"{path}: invalid target view data "
+                                  f"({type(exc).__name__}: {_short(exc)})") from None
         if header.get("n_features") != len(view):
             raise TargetViewError(f"{path}: header says {header.get('n_features')} features, "
                                   f"file holds {len(view)}")
         if camera is not None:
             view.check_camera(camera)
         return view
+
+
+def _short(exc: Exception) -> str:
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return text if len(text) <= 120 else text[:117] + "..."
+
+
+def _check_archive(path: Path) -> None:
+    """Refuse an archive too large on disk or expanded (before numpy reads a member)."""
+    size = path.stat().st_size
+    if size > MAX_FILE_BYTES:
+        raise TargetViewError(f"{path}: larger than {MAX_FILE_BYTES} bytes ({size} bytes): "
+                              "not a target view file")
+    if not zipfile.is_zipfile(path):
+        return  # numpy says what it is
+    with zipfile.ZipFile(path) as archive:
+        expanded = sum(info.file_size for info in archive.infolist())
+    if expanded > MAX_EXPANDED_BYTES:
+        raise TargetViewError(f"{path}: members expand to {expanded} bytes (more than "
+                              f"{MAX_EXPANDED_BYTES}): not a target view file")
+
+
+_HEADER_TYPES = {"detector": str, "frames": int, "created": str, "stability": dict,
+                 "n_features": int, "calibration": dict}
+
+
+def _header_problem(header: dict) -> str | None:
+    """What is wrong with the types of a header's keys (None: nothing)."""
+    for key, kind in _HEADER_TYPES.items():
+        value = header.get(key)
+        if value is None and key in ("created", "stability", "frames"):
+            continue
+        if not isinstance(value, kind) or isinstance(value, bool):
+            return f"{key} must be {kind.__name__}, got {type(value).__name__}"
+    if not all(isinstance(k, str) for k in header["calibration"]):
+        return "calibration keys must be strings"
+    if header.get("frames") is not None and header["frames"] < 1:
+        return f"frames must be >= 1, got {header['frames']}"
+    return None
 
 
 def _config_of(calibration: dict) -> CameraConfig:
@@ -230,12 +292,24 @@ def load_target_view(path) -> BearingFrame:
     if p.suffix.lower() == ".npz":
         return TargetView.load(p).frame()
     try:
+        if "\0" in str(p):
+            raise OSError("the path contains a NUL character")
+        size = p.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise OSError(f"larger than {MAX_FILE_BYTES} bytes ({size} bytes)")
         data = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise TargetViewError(f"{p}: target view: cannot read: {exc}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise TargetViewError(f"{p}: target view: cannot read: {_short(exc)}") from None
     if not isinstance(data, dict) or "ids" not in data or "bearings_rad" not in data:
         raise TargetViewError(f"{p}: target view: expected an object with 'ids' and "
                               "'bearings_rad'")
+    ids, bearings = data["ids"], data["bearings_rad"]
+    if not (isinstance(ids, list) and all(isinstance(i, int) and not isinstance(i, bool)
+                                          for i in ids)):
+        raise TargetViewError(f"{p}: target view: 'ids' must be a list of integers")
+    if not (isinstance(bearings, list) and all(
+            isinstance(b, (int, float)) and not isinstance(b, bool) for b in bearings)):
+        raise TargetViewError(f"{p}: target view: 'bearings_rad' must be a list of numbers")
     try:
         return BearingFrame.create(data["ids"], data["bearings_rad"], stamp=0.0)
     except BadFrameError as exc:

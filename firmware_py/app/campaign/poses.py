@@ -8,8 +8,9 @@ import math
 from typing import Annotated
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, Field, model_validator
 
+from firmware_py.core.schema import STRICT
 from hil_sim.config import START_CLEARANCE_M, StartPose
 
 #: Most start poses (and runs) one campaign may hold.
@@ -17,17 +18,21 @@ MAX_RUNS = 1_000_000
 
 
 def unique(values: list) -> list:
-    """``values`` when its items are distinct; raises ValueError naming a repeat."""
+    """``values`` when its items are distinct; raises ValueError naming a repeat (linear
+    time: hashable items, lists as tuples)."""
+    first: dict = {}
     for i, v in enumerate(values):
-        if v in values[:i]:
-            raise ValueError(f"item {i} repeats item {values.index(v)} ({v!r})")
+        key = tuple(v) if isinstance(v, list) else v
+        if key in first:
+            raise ValueError(f"item {i} repeats item {first[key]} ({v!r})")
+        first[key] = i
     return values
 
 
 def _check_axis(axis: tuple[float, float, int]) -> tuple[float, float, int]:
     start, stop, count = axis
-    if not (math.isfinite(start) and math.isfinite(stop)):
-        raise ValueError("start and stop must be finite")
+    if not (math.isfinite(start) and math.isfinite(stop) and math.isfinite(stop - start)):
+        raise ValueError("start and stop must be finite (and so must stop - start)")
     if not 1 <= count <= MAX_RUNS:
         raise ValueError(f"count must be 1..{MAX_RUNS}, got {count}")
     if count > 1 and not start < stop:
@@ -37,8 +42,9 @@ def _check_axis(axis: tuple[float, float, int]) -> tuple[float, float, int]:
 
 def _check_radii(radii: tuple[float, float]) -> tuple[float, float]:
     lo, hi = radii
-    if not (math.isfinite(lo) and math.isfinite(hi) and 0.01 <= lo < hi):
-        raise ValueError("must be [inner, outer] m with 0.01 <= inner < outer")
+    if not (math.isfinite(lo) and math.isfinite(hi * hi) and 0.01 <= lo < hi):
+        raise ValueError("must be [inner, outer] m with 0.01 <= inner < outer "
+                         "(outer squared finite)")
     return radii
 
 
@@ -51,7 +57,7 @@ class Grid(BaseModel):
     """Start poses on a grid: x, z (m) and phi_deg (deg), each [start, stop, count].
     Grid points at the target (the origin) are left out."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     x: GridAxis
     z: GridAxis
@@ -63,7 +69,7 @@ class RandomPoses(BaseModel):
     around the target, any heading, from ``seed`` (positions rounded to 1 mm, headings to
     0.01 deg)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     count: int = Field(ge=1, le=MAX_RUNS)
     radius_m: Annotated[tuple[float, float], AfterValidator(_check_radii)]
@@ -73,7 +79,7 @@ class RandomPoses(BaseModel):
 class Poses(BaseModel):
     """Exactly one of ``list`` ([x m, z m, phi deg], ...), ``grid`` or ``random``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     list: PoseList | None = None
     grid: Grid | None = None
