@@ -52,6 +52,12 @@ transport:
   bearing_udp:
     host: 127.0.0.1             # the vision process sends here (drivers/bearing_udp.py)
     port: 29537
+    # sender: 127.0.0.1:40000   # accept this sender only (default: the first, re-pinned
+    #                           # after sender_timeout s of silence)
+    sender_timeout: 1.0         # s
+    max_rejected: 10            # hold while this many frames were dropped (foreign,
+    reject_window: 1.0          #   out of order, bad) in the last reject_window s
+    # auth_key_file: /etc/tt1d/bearing.key   # HMAC-SHA256 key (hex or raw): tags required
 
 target:
   view_file: target.npz         # taught with `tt1d teach`; relative to this file
@@ -61,3 +67,4 @@ logging:
   level: INFO
   flush_interval: 1.0
   lock_file: /run/tt1d/tt1d.lock
+  on_write_error: stop        # record not writable (disk full): stop | continue

@@ -136,3 +136,14 @@ def host_port(text: str) -> tuple[str, int]:
     if p > 65535:
         raise BadArgument(f"port must be 1-65535, got {p}")
     return host, p
+
+
+def key_file(text: str) -> bytes:
+    """The path of a key file (hex digits or raw bytes, `drivers.datagram_guard`) -> the
+    key. The key itself never goes on a command line."""
+    from drivers.datagram_guard import KeyFileError, read_key_file
+
+    try:
+        return read_key_file(text)
+    except KeyFileError as exc:
+        raise BadArgument(str(exc)) from None

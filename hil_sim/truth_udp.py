@@ -20,8 +20,12 @@ Wire format, version 1 (one pose per datagram, little-endian, exactly 44 bytes):
     36     8     phi       rad }
 
 Anything else (size, magic, version, reserved bytes, non-finite numbers) is counted by
-reason in `TruthPoseReceiver.counters` and dropped; so are datagrams older (by ``seq``)
-than the newest accepted one.
+reason in `TruthPoseReceiver.counters` and dropped. The receiver pins one sender, as the
+bearing frames do (`drivers.datagram_guard.SenderGuard`): datagrams from another sender
+(``foreign_sender``) or not newer (by ``seq``) than the last one taken
+(``seq_duplicates``, ``seq_regressions``) are dropped and counted; a sender silent for
+more than ``sender_timeout`` s is replaced by the next (``sender_changes``: a restarted
+simulator).
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from collections import Counter
 from collections.abc import Callable
 
 from drivers.bearing_udp import DatagramSender
+from drivers.datagram_guard import SenderGuard
 from hil_sim.cli_args import LOOPBACK
 
 MAGIC = b"TT1T"
@@ -93,12 +98,14 @@ class TruthPoseReceiver:
     """Non-blocking receiver; ``pose()`` is the ``pose_fn`` of a `RenderedCamera`.
 
     pose() drains the socket (at most ``max_packets`` datagrams) and returns the newest
-    pose (x m, z m, phi rad), or None before the first one and when none arrived for
-    ``timeout`` s on ``clock`` (a dead simulator: the camera then gives no frames and
-    the loop holds on frame age instead of seeing a frozen world)."""
+    pose (x m, z m, phi rad) of the pinned sender, or None before the first one and when
+    none arrived for ``timeout`` s on ``clock`` (a dead simulator: the camera then gives
+    no frames and the loop holds on frame age instead of seeing a frozen world).
+    sender_timeout (s): silence of the pinned sender after which another is taken."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, *, timeout: float = 0.5,
-                 clock: Callable[[], float] = time.monotonic, max_packets: int = 1024):
+                 clock: Callable[[], float] = time.monotonic, max_packets: int = 1024,
+                 sender_timeout: float = 1.0):
         if not (math.isfinite(timeout) and timeout > 0):
             raise ValueError(f"timeout must be finite and > 0 s, got {timeout}")
         if host not in LOOPBACK:
@@ -111,13 +118,14 @@ class TruthPoseReceiver:
         self.clock = clock
         self.max_packets = int(max_packets)
         self.counters: Counter = Counter()
+        self.guard = SenderGuard(sender_timeout=sender_timeout, counters=self.counters)
         self.last: tuple[int, float, tuple[float, float, float]] | None = None
         self._last_arrival = -math.inf
 
     def pose(self) -> tuple[float, float, float] | None:
         for _ in range(self.max_packets):
             try:
-                data = self._sock.recv(65535)
+                data, address = self._sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
@@ -129,11 +137,11 @@ class TruthPoseReceiver:
                 self.counters["bad"] += 1
                 self.counters[f"bad_{exc.reason}"] += 1
                 continue
-            if self.last is not None and seq <= self.last[0]:
-                self.counters["stale"] += 1
+            arrival = self.clock()
+            if self.guard.admit(address, seq, arrival) is not None:
                 continue
             self.last = (seq, t, pose)
-            self._last_arrival = self.clock()
+            self._last_arrival = arrival
             self.counters["poses"] += 1
         if self.last is None or self.clock() - self._last_arrival > self.timeout:
             return None

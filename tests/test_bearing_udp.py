@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import math
 import select
 import socket
@@ -17,6 +19,7 @@ from drivers.bearing_udp import (
     HEADER,
     MAGIC,
     MAX_FEATURES,
+    TAG_SIZE,
     BearingUdpSender,
     BearingUdpSource,
     decode_frame,
@@ -57,6 +60,26 @@ def test_layout_is_documented_little_endian():
     assert struct.unpack_from("<2q2d", data, 24) == (7, 9, 0.5, -0.25)
 
 
+def test_tagged_layout_is_the_documented_hmac():
+    key = bytes(range(32))
+    frame = BearingFrame.create([7, 9], [0.5, -0.25], stamp=1.5, seq=3)
+    data = encode_frame(frame, age=0.25, key=key)
+    body = encode_frame(frame, age=0.25)
+    assert TAG_SIZE == 32 and len(data) == 24 + 16 * 2 + 32 and data[5] == 0x01
+    assert data[6:-32] == body[6:]                   # the same frame, flags bit 0 set
+    assert data[-32:] == hmac.new(key, data[:-32], hashlib.sha256).digest()
+    back, _ = decode_frame(data, 10.0, key=key)
+    assert back.ids.tolist() == [7, 9] and back.seq == 3
+    back, _ = decode_frame(data, 10.0)               # no key: the tag is ignored
+    assert back.ids.tolist() == [7, 9]
+
+
+def test_the_largest_tagged_frame_fits_one_datagram():
+    n = MAX_FEATURES
+    big = BearingFrame.create(np.arange(n), np.zeros(n), stamp=0.0)
+    assert len(encode_frame(big, key=b"k" * 32)) <= 65507
+
+
 def test_nan_bearings_are_dropouts():
     data = HEADER.pack(MAGIC, 1, 0, 2, 1, 0.0, 0.0) + struct.pack("<2q2d", 1, 2, 0.1, math.nan)
     frame, _ = decode_frame(data, arrival=0.0)
@@ -72,7 +95,8 @@ def _good():
     (b"TT1B", "size"),
     (b"XXXX" + _good()[4:], "magic"),
     (_good()[:4] + b"\x02" + _good()[5:], "version"),
-    (_good()[:5] + b"\x01" + _good()[6:], "flags"),
+    (_good()[:5] + b"\x02" + _good()[6:], "flags"),
+    (_good()[:5] + b"\x01" + _good()[6:], "size"),      # flags say a tag follows: none
     (_good()[:-1], "size"),
     (_good() + b"\x00", "size"),
     (HEADER.pack(MAGIC, 1, 0, 0, 1, math.nan, 0.0), "stamp"),
@@ -164,6 +188,17 @@ def test_config_validation():
         BearingUdpConfig(port=70000)
     with pytest.raises(ValidationError):
         BearingUdpConfig(extra=1)
+    for bad in ({"sender": "localhost:5000"}, {"sender": "127.0.0.1"},
+                {"sender": "127.0.0.256:1"}, {"sender": "127.0.0.1:0"},
+                {"sender": "127.0.0.1:65536"}, {"sender_timeout": math.inf},
+                {"sender_timeout": math.nan}, {"sender_timeout": 0.0},
+                {"reject_window": math.inf}, {"max_rejected": 0}, {"host": "127.0.0.1\0"},
+                {"host": "h" * 254}, {"auth_key_file": ""}, {"auth_key_file": "k\0ey"}):
+        with pytest.raises(ValidationError):
+            BearingUdpConfig(**bad)
+    cfg = BearingUdpConfig(sender=" 127.000.0.1:05000 ")
+    assert cfg.sender == "127.0.0.1:5000" and cfg.sender_address == ("127.0.0.1", 5000)
+    assert BearingUdpConfig().sender_address is None and BearingUdpConfig().auth_key is None
 
 
 def test_source_on_a_busy_port_raises_oserror(source):
