@@ -12,7 +12,9 @@ from __future__ import annotations
 import re
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
+
+from firmware_py.core.schema import STRICT, SafePath
 
 #: CANSimple node ids are 6 bits (the arbitration id is node_id << 5 | cmd_id).
 MAX_NODE_ID = 0x3F
@@ -49,7 +51,7 @@ class CanTransportConfig(BaseModel):
     max_rx_per_poll:    frames processed per `poll` at most (bounds the cycle time).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     interface: str = Field(default="socketcand", min_length=1)
     channel: str = Field(default="vcan0", min_length=1)
@@ -110,11 +112,17 @@ class MavlinkTransportConfig(BaseModel):
     signing_key:        MAVLink 2 signing secret, 64 hex digits (32 bytes); None: unsigned.
     signing_link_id:    link id put in our signatures (0..255).
     record_tlog:        path of a .tlog recording every message sent and received; None: off.
+    vehicle_address:    UDP only: `HOST:PORT` the vehicle sends from; the link is pinned
+                        to it from the start and never moves. None: pinned to the address
+                        of the target's first HEARTBEAT, moved only after `link_timeout`
+                        without one (docs/mavlink.md, "Link pinning and floods").
+    max_rx_per_poll:    datagrams (UDP) or messages (TCP, serial) read per `poll` at most
+                        (bounds the cycle time under a flood).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
-    connection: str = "udpin:127.0.0.1:14550"
+    connection: SafePath = "udpin:127.0.0.1:14550"
     baud: int = Field(default=115200, ge=1200, le=12_000_000)
     source_system: int = Field(default=1, ge=1, le=255)
     source_component: int = Field(default=191, ge=1, le=255)
@@ -131,7 +139,9 @@ class MavlinkTransportConfig(BaseModel):
     hold_mode: int = Field(default=HOLD_MODE, ge=0, le=255)
     signing_key: str | None = None
     signing_link_id: int = Field(default=1, ge=0, le=255)
-    record_tlog: str | None = None
+    record_tlog: SafePath | None = None
+    vehicle_address: str | None = None
+    max_rx_per_poll: int = Field(default=256, ge=1, le=100_000)
 
     @field_validator("connection")
     @classmethod
@@ -158,6 +168,23 @@ class MavlinkTransportConfig(BaseModel):
             raise ValueError("signing_key must be 64 hex digits (a 32-byte secret)")
         return value.lower()
 
+    @field_validator("vehicle_address")
+    @classmethod
+    def _vehicle_address(cls, value: str | None) -> str | None:
+        if value is None:
+            return None
+        value = value.strip()
+        m = re.fullmatch(r"([A-Za-z0-9_.\-]+):(\d{1,5})", value)
+        if not m or not 0 < int(m.group(2)) < 65536:
+            raise ValueError(f"vehicle_address {value!r} is not HOST:PORT (port 1..65535)")
+        return value
+
+    @model_validator(mode="after")
+    def _address_needs_udp(self) -> "MavlinkTransportConfig":
+        if self.vehicle_address is not None and not self.connection.startswith("udp"):
+            raise ValueError("vehicle_address applies to udpin/udpout connections only")
+        return self
+
     @property
     def signing_secret(self) -> bytes | None:
         return bytes.fromhex(self.signing_key) if self.signing_key else None
@@ -168,13 +195,79 @@ class BearingUdpConfig(BaseModel):
 
     host, port:           address to listen on (127.0.0.1; port 0: ephemeral).
     max_packets_per_poll: datagrams read per `poll` at most (bounds the cycle time).
+    sender:               ``"A.B.C.D:PORT"``, the only sender accepted (the IPv4 address
+                          the receiver sees); None: the first sender is pinned, replaced
+                          by another after ``sender_timeout`` s of silence.
+    sender_timeout:       s of silence of the pinned sender after which a new sender (or,
+                          from the same address, a restarted sequence) is accepted.
+    reject_window,
+    max_rejected:         the source holds (hands out no frame, status "rejecting") while
+                          ``max_rejected`` or more datagrams (malformed, unauthenticated,
+                          foreign, out of order) were dropped in the last
+                          ``reject_window`` s.
+    auth_key_file:        file of the HMAC-SHA256 key (hex digits or raw bytes, at least
+                          16 bytes; relative: to the working directory); every frame must
+                          then carry a valid tag. None: no authentication. Read when the
+                          configuration is validated; the key is never logged.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
-    host: str = Field(default="127.0.0.1", min_length=1)
+    host: str = Field(default="127.0.0.1", min_length=1, max_length=253)
     port: int = Field(default=BEARING_UDP_PORT, ge=0, le=65535)
     max_packets_per_poll: int = Field(default=256, ge=1, le=100_000)
+    sender: str | None = Field(default=None, max_length=64)
+    sender_timeout: float = Field(default=1.0, gt=0.0, le=60.0)
+    reject_window: float = Field(default=1.0, gt=0.0, le=60.0)
+    max_rejected: int = Field(default=10, ge=1, le=1_000_000)
+    auth_key_file: SafePath | None = None
+    _auth_key: bytes | None = None
+
+    @field_validator("host")
+    @classmethod
+    def _host(cls, value: str) -> str:
+        if "\0" in value:
+            raise ValueError("host must not contain a NUL character")
+        return value
+
+    @field_validator("sender")
+    @classmethod
+    def _sender(cls, value: str | None) -> str | None:
+        if value is None:
+            return None
+        m = re.fullmatch(r"(\d{1,3})\.(\d{1,3})\.(\d{1,3})\.(\d{1,3}):(\d{1,5})", value.strip())
+        if not (m and all(int(g) <= 255 for g in m.groups()[:4])
+                and 1 <= int(m.group(5)) <= 65535):
+            raise ValueError("sender must be A.B.C.D:PORT (an IPv4 address, port 1-65535)")
+        return ".".join(str(int(g)) for g in m.groups()[:4]) + f":{int(m.group(5))}"
+
+    @field_validator("auth_key_file")
+    @classmethod
+    def _key_file(cls, value: str | None) -> str | None:
+        if value is not None:  # KeyFileError (a ValueError) names the problem
+            from drivers.datagram_guard import read_key_file  # only when configured
+            read_key_file(value)
+        return value
+
+    @model_validator(mode="after")
+    def _read_key(self) -> "BearingUdpConfig":
+        if self.auth_key_file is not None:
+            from drivers.datagram_guard import read_key_file
+            self._auth_key = read_key_file(self.auth_key_file)
+        return self
+
+    @property
+    def sender_address(self) -> tuple[str, int] | None:
+        """``sender`` as (host, port); None: not configured."""
+        if self.sender is None:
+            return None
+        host, port = self.sender.rsplit(":", 1)
+        return host, int(port)
+
+    @property
+    def auth_key(self) -> bytes | None:
+        """The key read from ``auth_key_file`` (None: no authentication)."""
+        return self._auth_key
 
 
 class CaptureConfig(BaseModel):
@@ -188,9 +281,9 @@ class CaptureConfig(BaseModel):
     open_timeout: s to wait for the first frame in `open()`.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
-    source: int | str = 0
+    source: int | SafePath = 0
     fps: float | None = Field(None, ge=0.0, le=1000.0)
     loop: bool = False
     width: int | None = Field(None, ge=1)

@@ -1,8 +1,8 @@
 """MAVLink encodings of the ArduPilot Rover link (pymavlink's default dialect, MAVLink 2):
 Rover custom modes and the HEARTBEAT base_mode Rover sets for them, the "velocity + yaw
 rate" setpoint mask, ArduPilot's telemetry stream groups and the message-interval
-rules, result / enum names, the frame mapping between the paper and MAVLink, and the
-non-blocking receive (`drain`).
+rules, result / enum names, the frame mapping between the paper and MAVLink, the
+non-blocking receive (`drain`) and the UDP link pinned to one vehicle address (`UdpPeers`).
 Shared by the driver (`drivers.mavlink_rover`) and the simulated vehicle
 (`hil_sim.mavlink_vehicle`). MAVLink 2 is forced: MAVLINK20 is set before pymavlink is
 imported here (its `mavutil` can be imported from this module), or the dialect is reloaded
@@ -20,6 +20,11 @@ from __future__ import annotations
 
 import math
 import os
+import socket
+import struct
+import sys
+import time
+from collections import OrderedDict
 from collections.abc import Callable
 
 from firmware_py.core.angles import wrap
@@ -182,6 +187,156 @@ def ned_to_pose(north: float, east: float, yaw: float) -> tuple[float, float, fl
 
 
 # --------------------------------------------------------------------- receiving
+#: Addresses a UDP link writes to before it is pinned (the most recent senders), and how
+#: long one is kept after its last datagram, s.
+UNPINNED_PEERS, UNPINNED_PEER_TTL = 4, 5.0
+#: Linux socket option: the kernel's count of datagrams dropped on a full receive buffer,
+#: delivered with each datagram (not exported by the socket module).
+_SO_RXQ_OVFL = 40
+_UDP_MAX_PACKET_LEN = 65535
+
+
+class UdpPeers:
+    """The addresses a pymavlink UDP connection reads from and writes to, pinned to
+    one vehicle. pymavlink's udpin adds every sender to `conn.clients` and writes every
+    message to all of them, so a flood from many source ports grows the fan-out without
+    bound; this takes over the connection's receive path (`recv`, used by `drain`) and,
+    on udpin, its client set:
+
+    * unpinned: every datagram is parsed and handled; output goes to the
+      `UNPINNED_PEERS` addresses heard from most recently, each for
+      `UNPINNED_PEER_TTL` s after its last datagram.
+    * pinned (the first HEARTBEAT of `system`/`component` came from an address, or
+      `address` is fixed): datagrams from any other address are dropped unparsed and
+      counted (`foreign_address`); output goes to the pinned address only.
+    * re-pin: once the pinned address has sent no such HEARTBEAT for `repin_after` s,
+      datagrams from other addresses are parsed, and the first carrying one moves the
+      pin there (`repins`); the rest are dropped and counted. Never with a fixed
+      `address`.
+
+    `kernel_drops`: datagrams the kernel dropped because the receive buffer was full
+    (Linux SO_RXQ_OVFL; stays 0 elsewhere). Times `now` are the caller's clock, s.
+    """
+
+    def __init__(self, conn, system: int, component: int, repin_after: float,
+                 address: tuple[str, int] | None = None):
+        self._conn = conn
+        self._sock = conn.port
+        self._server = bool(conn.udp_server)
+        self._target = (int(system), int(component))
+        self._repin_after = float(repin_after)
+        self._fixed = address is not None
+        self._pinned: tuple[str, int] | None = address
+        self._pinned_hb = -math.inf
+        self._recent: OrderedDict[tuple[str, int], float] = OrderedDict()
+        self.foreign_address = 0
+        self.repins = 0
+        self.kernel_drops = 0
+        self.last_foreign: tuple[str, int] | None = None
+        self._cmsg = 0
+        if sys.platform.startswith("linux"):
+            try:
+                self._sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
+                self._cmsg = socket.CMSG_SPACE(4)
+            except OSError:
+                self._cmsg = 0
+        self._publish()
+
+    @property
+    def pinned(self) -> tuple[str, int] | None:
+        """The vehicle's (host, port), None before the first heartbeat."""
+        return self._pinned
+
+    @property
+    def fixed(self) -> bool:
+        return self._fixed
+
+    def recv(self) -> tuple[bytes, tuple[str, int] | None]:
+        """The next datagram and its sender, (b"", None) when none is pending."""
+        try:
+            if self._cmsg:
+                data, ancillary, _flags, addr = self._sock.recvmsg(_UDP_MAX_PACKET_LEN,
+                                                                   self._cmsg)
+                for level, kind, payload in ancillary:
+                    if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL:
+                        self.kernel_drops = struct.unpack("I", payload[:4])[0]
+            else:
+                data, addr = self._sock.recvfrom(_UDP_MAX_PACKET_LEN)
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            return b"", None
+        return data, addr
+
+    def admit(self, addr: tuple[str, int], now: float) -> bool:
+        """Whether a datagram from `addr` is to be parsed (False: dropped, counted)."""
+        if self._pinned is None or addr == self._pinned:
+            return True
+        if not self._fixed and now - self._pinned_hb > self._repin_after:
+            return True
+        self._drop(addr)
+        return False
+
+    def observe(self, addr: tuple[str, int], msgs: list, now: float) -> bool:
+        """Note the parsed messages of a datagram `admit` let through; whether they are
+        to be handled (False: dropped, counted)."""
+        beat = any(m.get_type() == "HEARTBEAT"
+                   and (m.get_srcSystem(), m.get_srcComponent()) == self._target for m in msgs)
+        if addr == self._pinned:
+            if beat:
+                self._pinned_hb = now
+            return True
+        if self._pinned is None:
+            self._recent[addr] = now
+            self._recent.move_to_end(addr)
+            while len(self._recent) > UNPINNED_PEERS:
+                self._recent.popitem(last=False)
+            if beat:
+                self._pin(addr, now)
+            else:
+                self._publish(now)
+            return True
+        if beat:   # the pinned address has been silent past repin_after
+            self.repins += 1
+            self._pin(addr, now)
+            return True
+        self._drop(addr)
+        return False
+
+    def expire(self, now: float) -> None:
+        """Forget unpinned peers silent for `UNPINNED_PEER_TTL` s."""
+        if self._pinned is None and self._recent:
+            stale = [a for a, t in self._recent.items() if now - t > UNPINNED_PEER_TTL]
+            for a in stale:
+                del self._recent[a]
+            if stale:
+                self._publish(now)
+
+    def write_targets(self) -> set:
+        """The addresses the connection writes to (udpin: its clients; udpout: its
+        destination)."""
+        return set(self._conn.clients) if self._server else {self._conn.destination_addr}
+
+    def _drop(self, addr: tuple[str, int]) -> None:
+        self.foreign_address += 1
+        self.last_foreign = addr
+
+    def _pin(self, addr: tuple[str, int], now: float) -> None:
+        self._pinned, self._pinned_hb = addr, now
+        self._recent.clear()
+        self._publish()
+
+    def _publish(self, now: float | None = None) -> None:
+        if not self._server:
+            return
+        if self._pinned is not None:
+            peers = [self._pinned]
+        else:
+            peers = [a for a, t in self._recent.items()
+                     if now is None or now - t <= UNPINNED_PEER_TTL]
+        wall = time.time()
+        self._conn.clients = set(peers)
+        self._conn.clients_last_alive = dict.fromkeys(peers, wall)
+
+
 def _reset_parser(mav) -> int:
     """Drop whatever the parser holds (an incomplete packet); returns the bytes dropped."""
     dropped = mav.buf_len()
@@ -191,22 +346,32 @@ def _reset_parser(mav) -> int:
     return dropped
 
 
-def drain(conn, handle: Callable, limit: int = _MAX_MESSAGES_PER_POLL) -> int:
-    """Read every message pending on `conn` without blocking and pass each to
-    `handle(msg)` (BAD_DATA included); returns how many datagrams/messages were read.
+def drain(conn, handle: Callable, limit: int = _MAX_MESSAGES_PER_POLL,
+          peers: UdpPeers | None = None, now: float = 0.0) -> int:
+    """Read the messages pending on `conn` without blocking, at most `limit` datagrams
+    (UDP) or messages, and pass each to `handle(msg)` (BAD_DATA included); returns how
+    many datagrams/messages were read (dropped ones included).
 
     UDP: a MAVLink packet never spans datagrams, so each datagram is parsed on its own
     and an incomplete packet left by one (garbage, truncation) is dropped instead of
-    swallowing the next datagram's valid packets. Streams (TCP, serial) are parsed
+    swallowing the next datagram's valid packets. With `peers` (a `UdpPeers` of this
+    connection; `now` its clock, s) datagrams are read through it and only those it
+    admits are parsed and handled; without, through pymavlink's `recv` (which adds every
+    sender to a udpin connection's clients). Streams (TCP, serial) are parsed
     continuously by pymavlink's `recv_msg`.
     """
     count = 0
     if isinstance(conn, mavutil.mavudp):
         while count < limit:
-            data = conn.recv()
+            if peers is None:
+                data, addr = conn.recv(), None
+            else:
+                data, addr = peers.recv()
             if not data:
                 break
             count += 1
+            if peers is not None and not peers.admit(addr, now):
+                continue
             mav = conn.mav
             if mav.buf_len():
                 _reset_parser(mav)
@@ -214,6 +379,8 @@ def drain(conn, handle: Callable, limit: int = _MAX_MESSAGES_PER_POLL) -> int:
                 msgs = mav.parse_buffer(data) or []
             except Exception:  # noqa: BLE001 - a corrupt packet must not kill the link
                 _reset_parser(mav)
+                continue
+            if peers is not None and not peers.observe(addr, msgs, now):
                 continue
             for msg in msgs:
                 if msg.get_type() != "BAD_DATA":

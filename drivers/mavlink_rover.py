@@ -21,6 +21,11 @@ yaw = -phi) live in `drivers.mavlink_protocol`, the .tlog writer in
 `drivers.mavlink_tlog`; this module holds the configuration section
 (`MavlinkTransportConfig`), `open_connection` and the driver.
 
+On UDP the link is pinned to the vehicle's address (`drivers.mavlink_protocol.UdpPeers`):
+output goes to that address only, input from any other is dropped and counted, at most
+`max_rx_per_poll` datagrams are read per poll, and a flood is logged (one line per
+`FLOOD_LOG_INTERVAL` s at most) and counted.
+
 Supported autopilot: ArduPilot Rover only (MAV_AUTOPILOT_ARDUPILOTMEGA with
 MAV_TYPE_GROUND_ROVER). Any other vehicle is refused with a clear error: PX4's
 differential rover ignores the yaw rate of offboard velocity setpoints, so the
@@ -30,7 +35,9 @@ control law's w would be lost.
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
+import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -42,6 +49,7 @@ from drivers.mavlink_protocol import (
     STATUSTEXT_LEN,
     STREAM_OF_MESSAGE,
     TYPE_MASK_VELOCITY_YAW_RATE,
+    UdpPeers,
     body_ned_command,
     drain,
     ensure_mavlink2,
@@ -57,6 +65,12 @@ from drivers.mavlink_protocol import (
 from drivers.mavlink_tlog import TlogWriter
 
 mavlink = ensure_mavlink2()
+log = logging.getLogger("tt1d.mavlink")
+
+#: Shortest interval between two flood log lines, s (loop clock).
+FLOOD_LOG_INTERVAL = 5.0
+#: Counters whose growth is a flood (logged, rate-limited).
+_FLOOD_COUNTERS = ("foreign_address", "rx_limited", "kernel_drops")
 
 #: COMMAND_ACK results that end an attempt (no retry): the vehicle said no.
 _REFUSALS = (mavlink.MAV_RESULT_DENIED, mavlink.MAV_RESULT_FAILED,
@@ -88,6 +102,8 @@ CLOSED, IDLE, WAIT_HEARTBEAT, STREAMS, SET_MODE, ARMING, CONFIRM, READY, STOPPED
     "stopped", "fault")
 #: States in which the asked telemetry streams are checked.
 _STREAM_CHECKED = (SET_MODE, ARMING, CONFIRM, READY)
+#: States set up with one vehicle: a re-pin to another address is a lost link.
+_LINK_IN_USE = (STREAMS, SET_MODE, ARMING, CONFIRM, READY)
 
 
 @dataclass
@@ -124,6 +140,9 @@ class MavlinkRoverDriver(BaseDriver):
         self._t0: float | None = None
         self._now = 0.0
         self._statustext_id = 0
+        self._peers: UdpPeers | None = None
+        self._flood_logged_at = -math.inf
+        self._flood_base: dict[str, int] = {}
         self._reset_vehicle_state()
 
     def _reset_vehicle_state(self) -> None:
@@ -145,7 +164,8 @@ class MavlinkRoverDriver(BaseDriver):
         self._lpos_t: float | None = None
         self._streams = _StreamWatch()
         self.counters = {"rx": 0, "ignored_foreign": 0, "bad_data": 0, "tx_setpoints": 0,
-                         "acks": 0}
+                         "acks": 0, "foreign_address": 0, "repins": 0, "rx_limited": 0,
+                         "kernel_drops": 0}
 
     # ------------------------------------------------------------------ properties
     @property
@@ -159,11 +179,26 @@ class MavlinkRoverDriver(BaseDriver):
         """The pymavlink connection (None before `open`)."""
         return self._conn
 
+    @property
+    def peers(self) -> UdpPeers | None:
+        """The UDP link's pinned peer set (None: not UDP, or not open)."""
+        return self._peers
+
     # ------------------------------------------------------------------ BaseDriver
     def open(self) -> None:
         if self._conn is not None:
             return
         self._conn = self._factory(self.config)
+        if isinstance(self._conn, mavutil.mavudp):
+            try:
+                self._peers = UdpPeers(self._conn, self.config.target_system,
+                                       self.config.target_component, self.config.link_timeout,
+                                       address=self._fixed_address())
+            except DriverError:
+                with contextlib.suppress(Exception):
+                    self._conn.close()
+                self._conn = None
+                raise
         if self.config.record_tlog:
             self._tlog = TlogWriter(self.config.record_tlog, self._wall)
         self._conn.mav.set_send_callback(self._on_send)
@@ -222,6 +257,7 @@ class MavlinkRoverDriver(BaseDriver):
             self._tlog.close()
             self._tlog = None
         self._conn = None
+        self._peers = None
         self._state = CLOSED
 
     # ------------------------------------------------------------------ extras
@@ -266,6 +302,8 @@ class MavlinkRoverDriver(BaseDriver):
                            if math.isfinite(self._yaw) else (math.nan,) * 3),
             "stream_method": self._streams.method,
             "stream_rates_hz": self._streams.rates(),
+            "vehicle_address": (_address_text(self._peers.pinned)
+                                if self._peers is not None and self._peers.pinned else None),
             **self.counters,
         }
         return BaseFeedback(ready=self._state == READY, error=self._error,
@@ -314,13 +352,65 @@ class MavlinkRoverDriver(BaseDriver):
         self._pending = _Pending(command, params, what, now)
         self._send_command(command, params, 0)
 
+    def _fixed_address(self) -> tuple[str, int] | None:
+        if self.config.vehicle_address is None:
+            return None
+        host, _, port = self.config.vehicle_address.rpartition(":")
+        try:
+            return socket.gethostbyname(host), int(port)
+        except OSError as exc:
+            raise DriverError(f"cannot resolve vehicle_address "
+                              f"{self.config.vehicle_address!r}: {exc}") from None
+
     def _service(self, now: float) -> None:
         self._send_heartbeat_if_due(now)
+        peers = self._peers
+        pinned = peers.pinned if peers is not None else None
+        limit = self.config.max_rx_per_poll
         try:
-            drain(self._conn, lambda m: self._handle(m, now))
+            read = drain(self._conn, lambda m: self._handle(m, now), limit, peers, now)
         except OSError as exc:
             self._fault(f"MAVLink link I/O error: {exc}")
+            read = 0
+        if read >= limit:
+            self.counters["rx_limited"] += 1
+        if peers is not None:
+            peers.expire(now)
+            self._note_peers(peers, pinned, now)
         self._advance(now)
+
+    def _note_peers(self, peers: UdpPeers, before, now: float) -> None:
+        """Counters of the pinned link; one log line per pin, re-pin and (rate-limited)
+        flood."""
+        c = self.counters
+        c["foreign_address"], c["kernel_drops"] = peers.foreign_address, peers.kernel_drops
+        c["repins"] = peers.repins
+        who = f"vehicle {self.config.target_system}/{self.config.target_component}"
+        if peers.pinned != before and before is None:
+            log.info("MAVLink link pinned to %s at %s", who, _address_text(peers.pinned))
+        elif peers.pinned != before:
+            log.warning("MAVLink link re-pinned: %s now at %s (was %s, no heartbeat there for "
+                        "over %g s)", who, _address_text(peers.pinned), _address_text(before),
+                        self.config.link_timeout)
+            if self._state in _LINK_IN_USE:   # a restarted vehicle is not the one set up
+                self._fault(f"MAVLink link lost: no heartbeat from {_address_text(before)} for "
+                            f"over {self.config.link_timeout:g} s (link_timeout); {who} now "
+                            f"sends from {_address_text(peers.pinned)}")
+        if now - self._flood_logged_at < FLOOD_LOG_INTERVAL:
+            return
+        grown = {k: c[k] - self._flood_base.get(k, 0) for k in _FLOOD_COUNTERS}
+        if not any(grown.values()):
+            return
+        since = ("" if math.isinf(self._flood_logged_at)
+                 else f" in the last {now - self._flood_logged_at:.1f} s")
+        last = _address_text(peers.last_foreign) if peers.last_foreign else "-"
+        log.warning("MAVLink flood%s: %d datagrams from other addresses dropped (last from "
+                    "%s), %d dropped by the kernel, input limit (%d per poll) reached in %d "
+                    "polls; link pinned to %s", since, grown["foreign_address"], last,
+                    grown["kernel_drops"], self.config.max_rx_per_poll, grown["rx_limited"],
+                    _address_text(peers.pinned) if peers.pinned else "nobody yet")
+        self._flood_logged_at = now
+        self._flood_base = {k: c[k] for k in _FLOOD_COUNTERS}
 
     def _from_vehicle(self, msg) -> bool:
         return (msg.get_srcSystem() == self.config.target_system
@@ -509,6 +599,10 @@ class MavlinkRoverDriver(BaseDriver):
                     self._state = READY
             elif now > self._deadline:
                 self._fault("no heartbeat confirming GUIDED and armed")
+
+
+def _address_text(addr: tuple[str, int] | None) -> str:
+    return f"{addr[0]}:{addr[1]}" if addr else "-"
 
 
 class _StreamWatch:

@@ -284,7 +284,9 @@ def test_garbage_and_foreign_systems_on_the_wire_are_ignored(procs):
             assert d.poll(time.monotonic()).error is None
             time.sleep(0.02)
         fb = d.poll(time.monotonic())
-        assert fb.extra["ignored_foreign"] > 0 and fb.extra["bad_data"] > 0
+        # parsed and ignored before the vehicle's first heartbeat pins the link, dropped
+        # unparsed from the stranger's address after it (the sprays while ready)
+        assert fb.extra["foreign_address"] > 0
     finally:
         d.stop()
         d.close()
