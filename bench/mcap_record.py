@@ -57,10 +57,18 @@ class Capture:
     """Stands in for the run record: keeps what `RunRecord` would queue."""
 
     closed = False
+    lost = None            # `RunRecord.lost`: never
+    stop_on_loss = True
 
     def __init__(self):
         self.items: list[tuple] = []
         self.probe: LoopProbe | None = None
+
+    def counter_snapshot(self) -> dict[str, int]:
+        return {}
+
+    def counter_sample(self, t: float, counters: dict) -> None:
+        self.items.append(("counters", {"t": t, "counters": dict(counters)}, None))
 
     def cycle(self, row: dict) -> None:
         self.items.append(("cycle", row, self.probe()))
@@ -106,10 +114,13 @@ def write(items, landmarks, path: Path, live_client: str = "none",
             if paced and kind == "cycle":
                 time.sleep(max(0.0, start + payload["t"] - time.perf_counter()))
             t0, c0 = time.perf_counter(), time.thread_time()
-            if kind == "event":
-                if extra is not None:
-                    rec.publisher.origin = extra
-                rec.publisher.event(payload)
+            if kind != "cycle":
+                if kind == "counters":
+                    rec.publisher.counters(payload)
+                else:
+                    if extra is not None:
+                        rec.publisher.origin = extra
+                    rec.publisher.event(payload)
                 pending[0] += time.perf_counter() - t0
                 pending[1] += time.thread_time() - c0
                 continue

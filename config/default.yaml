@@ -63,3 +63,4 @@ logging:
   level: INFO
   flush_interval: 1.0         # s
   lock_file: /tmp/tt1d.lock
+  on_write_error: stop        # record not writable (disk full): stop | continue

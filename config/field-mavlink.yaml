@@ -52,3 +52,4 @@ logging:
   root_dir: /var/lib/tt1d/runs
   level: INFO
   lock_file: /run/tt1d/tt1d.lock
+  on_write_error: stop        # record not writable (disk full): stop | continue

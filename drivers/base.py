@@ -14,7 +14,10 @@ transport beside this one.
 
 Optional capabilities are declared here with a default, so the loop never has to ask
 whether a driver has them: `BearingSource.status` / `BearingSource.reason` (None: the
-source does not report its state) and `BaseDriver.notify` (does nothing).
+source does not report its state), `BaseDriver.notify` (does nothing) and
+`counter_snapshot` on both (a copy of the driver's ``counters`` mapping, ints only; {}
+without one). A bearing source counts each frame it rejects as ``bad`` and
+``bad_<reason>`` (the loop reports these as bad frames).
 """
 
 from __future__ import annotations
@@ -30,6 +33,12 @@ from firmware_py.core.frames import BearingFrame
 #: Severities of `BaseDriver.notify`, on the syslog / MAV_SEVERITY scale (0 emergency .. 7 debug).
 NOTIFY_SEVERITY_ERROR = 3
 NOTIFY_SEVERITY_INFO = 6
+
+
+def int_counters(counters) -> dict[str, int]:
+    """A copy of a counters mapping (name -> count) with only its integer values."""
+    return {str(k): int(v) for k, v in dict(counters or {}).items()
+            if isinstance(v, (int, np.integer)) and not isinstance(v, bool)}
 
 
 class DriverError(RuntimeError):
@@ -54,6 +63,12 @@ class BearingSource(abc.ABC):
         """Human-readable account of `status` ("" or None when there is nothing to say).
         Default None."""
         return None
+
+    def counter_snapshot(self) -> dict[str, int]:
+        """The counters so far (name -> count: bad frames by reason, garbage, drops...): a
+        copy of ``self.counters`` when the object keeps one, else {}. Costs a dict copy:
+        the loop calls it about once per second, never per cycle."""
+        return int_counters(getattr(self, "counters", None))
 
     def close(self) -> None:  # noqa: B027 - optional hook, nothing to release by default
         """Release resources."""
@@ -109,6 +124,12 @@ class BaseDriver(abc.ABC):
         """Tell the operator (e.g. STATUSTEXT to a ground station) `text`, with `severity`
         on the syslog scale (`NOTIFY_SEVERITY_ERROR` for a fault). Must not block. Default:
         nothing (a base without an operator channel)."""
+
+    def counter_snapshot(self) -> dict[str, int]:
+        """The counters so far (name -> count: bad frames by reason, garbage, drops...): a
+        copy of ``self.counters`` when the object keeps one, else {}. Costs a dict copy:
+        the loop calls it about once per second, never per cycle."""
+        return int_counters(getattr(self, "counters", None))
 
     def close(self) -> None:  # noqa: B027 - optional hook, nothing to release by default
         """Release the transport (after `stop`)."""

@@ -28,7 +28,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
 from drivers.config import (
     BearingUdpConfig,
@@ -38,7 +38,7 @@ from drivers.config import (
 )
 from firmware_py.core.control import ControllerConfig
 from firmware_py.core.robot import RobotConfig
-from firmware_py.core.schema import ConfigError, parse_yaml, read_yaml, validate
+from firmware_py.core.schema import STRICT, ConfigError, SafePath, parse_yaml, read_yaml, validate
 from firmware_py.core.tensor import EstimationConfig
 from firmware_py.data import data_file
 from firmware_py.runtime.loop import LoopConfig
@@ -74,7 +74,7 @@ class SimTransport(BaseModel):
     arm_polls:      polls the simulated base takes to become ready.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     kind: Literal["sim"] = "sim"
     initial_pose: StartPose = (-0.55, -1.35, -35.0)
@@ -99,7 +99,7 @@ class CanTransport(BaseModel):
     seed: seeds the estimator's RANSAC (None: from the OS, the field default).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     kind: Literal["can"]
     can: CanTransportConfig = CanTransportConfig()
@@ -113,7 +113,7 @@ class MavlinkTransport(BaseModel):
     (`drivers.mavlink_rover.MavlinkTransportConfig`); bearing frames arrive over UDP
     (``bearing_udp``); ``hil`` and ``seed`` as in `CanTransport`."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     kind: Literal["mavlink"]
     mavlink: MavlinkTransportConfig = MavlinkTransportConfig()
@@ -136,9 +136,9 @@ class TargetConfig(BaseModel):
                file. None: the simulator measures it at the origin (sim only).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
-    view_file: str | None = None
+    view_file: SafePath | None = None
 
 
 class LoggingConfig(BaseModel):
@@ -149,21 +149,25 @@ class LoggingConfig(BaseModel):
     level:          log level on stderr.
     flush_interval: telemetry flushed (and fsynced) at least this often, s (<= 1).
     lock_file:      one `tt1d run` at a time holds an exclusive lock on this file.
+    on_write_error: a record that cannot be written (disk full, I/O error, writer too
+                    slow): "stop" faults the run (zero sent, exit 1), "continue" goes on
+                    unrecorded (`firmware_py.runtime.records`).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
-    root_dir: str = "runs"
+    root_dir: SafePath = "runs"
     record: bool = True
     level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     flush_interval: float = Field(default=1.0, gt=0.0, le=1.0)
-    lock_file: str = "/tmp/tt1d.lock"  # noqa: S108 - an flock target, not a data file
+    lock_file: SafePath = "/tmp/tt1d.lock"  # noqa: S108 - an flock target, not a data file
+    on_write_error: Literal["stop", "continue"] = "stop"
 
 
 class Tt1dConfig(BaseModel):
     """The whole configuration file (see the module docstring)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     robot: RobotConfig = RobotConfig()
     controller: ControllerConfig = ControllerConfig()

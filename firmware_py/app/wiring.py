@@ -197,7 +197,8 @@ def build_loop(cfg: Tt1dConfig, *, clock: Clock | None = None,
     if rec is None and (cfg.logging.record if record is None else record):
         rec = RunRecord.create(cfg.logging.root_dir, config_dump or resolved(cfg),
                                name=record_name, flush_interval=cfg.logging.flush_interval,
-                               threaded=record_threaded)
+                               threaded=record_threaded,
+                               on_write_error=cfg.logging.on_write_error)
     estops = []
     if cfg.supervisor.estop_file:
         path = Path(cfg.supervisor.estop_file)

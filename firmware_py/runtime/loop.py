@@ -29,6 +29,14 @@ Every phase change is also sent to ``driver.notify(text)`` (MAVLink: STATUSTEXT 
 ground station; a fault with ``severity=NOTIFY_SEVERITY_ERROR``; other drivers ignore it).
 The controller's time ``t`` (s) starts at 0 when bootstrap begins and does not advance
 while the run holds (its references of eq. 17 wait for the robot).
+
+Counters (`FirmwareLoop.counter_totals`): the bearing source's and the base driver's
+(``counter_snapshot``), the record's and the loop's own, named ``bearing.*``, ``base.*``,
+``record.*``, ``loop.*``; sampled every `COUNTER_PERIOD_S` (never per cycle) into the
+record (/tt1d/counters) and, final, into summary.json and `LoopResult.counters`. A hold
+names what the inputs did: the bearing source's account, the bad frames of the last
+`BAD_FRAME_WINDOW_S` or more by reason, the controller's reason for an invalid output.
+A lost run record (`RunRecord.lost`, with ``stop_on_loss``) is a fault.
 """
 
 from __future__ import annotations
@@ -37,17 +45,19 @@ import gc
 import logging
 import math
 import time
+from collections import Counter, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
 from drivers.base import NOTIFY_SEVERITY_ERROR, BaseDriver, BaseFeedback, BearingSource
 from firmware_py.core.clock import Clock, TimeScale
 from firmware_py.core.control import Controller, ControlResult
 from firmware_py.core.estimator import Estimator
 from firmware_py.core.frames import BadFrameError, BearingFrame
+from firmware_py.core.schema import STRICT
 from firmware_py.core.tensor import TensorEstimate
 from firmware_py.core.views import form_triplets
 from firmware_py.runtime.phases import Phase, PhaseError, PhaseMachine, Transition, controller_phase
@@ -60,6 +70,35 @@ from firmware_py.runtime.records import (
 from firmware_py.runtime.supervisor import Command, Supervisor
 
 log = logging.getLogger("tt1d.loop")
+
+COUNTER_PERIOD_S = 1.0     # loop-clock s between counter samples
+BAD_FRAME_WINDOW_S = 1.0   # a hold reports the bad frames of at least the last this many s
+
+#: hold causes of the supervisor (`Supervisor.assess`) by their start -> counter name
+HOLD_KINDS = (("stale frames", "stale_frames"), ("no estimate", "no_estimate"),
+              ("estimate untrustworthy", "untrustworthy"),
+              ("controller output invalid", "output_invalid"), ("stop requested", "stop"))
+
+
+def hold_kind(cause: str) -> str:
+    """The counter name of a hold cause (``loop.holds_<kind>``)."""
+    for start, kind in HOLD_KINDS:
+        if cause.startswith(start):
+            return kind
+    head = cause.split(" ", 2)
+    if len(head) > 1 and head[0].isdigit() and head[1] == "inliers":
+        return "few_inliers"
+    return "other"
+
+
+def bad_frames_by_reason(counts: dict[str, int]) -> dict[str, int]:
+    """A bearing source's rejected frames by reason from its counters (``bad_<reason>``;
+    what ``bad`` counts beyond them is ``other``)."""
+    out = {k[4:]: n for k, n in counts.items() if k.startswith("bad_") and n}
+    rest = counts.get("bad", 0) - sum(out.values())
+    if rest > 0:
+        out["other"] = rest
+    return out
 
 
 class LoopConfig(BaseModel):
@@ -74,7 +113,7 @@ class LoopConfig(BaseModel):
     realtime_priority: SCHED_FIFO priority to request (1-99; None: normal scheduling).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     rate_hz: float = Field(default=30.0, gt=0.0, le=1000.0)
     max_frame_age: float = Field(default=0.5, gt=0.0)
@@ -161,6 +200,8 @@ class LoopResult:
     missed_deadlines: int
     transitions: list[Transition] = field(default_factory=list)
     timing: dict = field(default_factory=dict)
+    counters: dict[str, int] = field(default_factory=dict)   # final `counter_totals`
+    bad_frames: int = 0   # rejected by the loop and by the bearing source
 
     @property
     def exit_code(self) -> int:
@@ -200,7 +241,14 @@ class FirmwareLoop:
         self.cycles = 0
         self.overruns = 0
         self.missed_deadlines = 0
-        self.bad_frames = 0
+        self.holds: Counter = Counter()          # by `hold_kind`
+        self._loop_bad: Counter = Counter()      # frames the loop rejected, by reason
+        self._loop_bad_total = 0
+        self._source_bad = 0                     # the source's, as of the last sample
+        self._samples: deque = deque(maxlen=8)   # (t, bad frames by reason)
+        self._next_sample = -math.inf
+        self._counter_failures: set[str] = set()
+        self._invalid_reason: str | None = None
         self.initial: BearingFrame | None = None
         self.frame: BearingFrame | None = None
         self.estimate: TensorEstimate | None = None
@@ -215,6 +263,12 @@ class FirmwareLoop:
         self._output_valid = True
         self._stopped_base = False
         self._rec_prev = None  # previous recorded normalised tensor (sign continuity)
+
+    @property
+    def bad_frames(self) -> int:
+        """Bad bearing frames so far: rejected by the loop, and by the source (as of the
+        last counter sample)."""
+        return self._loop_bad_total + self._source_bad
 
     # ------------------------------------------------------------------ inputs from outside
     def request_stop(self, cause: str) -> None:
@@ -251,13 +305,42 @@ class FirmwareLoop:
                     source=str(tr.source), target=str(tr.target), cause=tr.cause)
         self._notify(f"tt1d: phase {tr.target} ({tr.cause})", fault=tr.target is Phase.FAULT)
 
-    def _with_source_reason(self, cause: str) -> str:
+    def _hold_cause(self, now: float, cause: str) -> str:
         """The hold cause, plus the bearing source's own account when it has one that is
-        not "ok" (a camera source: "black image", "unreadable camera", ...)."""
+        not "ok" (a camera source: "black image", "unreadable camera", ...), the
+        controller's reason for an invalid output, and the bad frames of the last
+        `BAD_FRAME_WINDOW_S` (or more) by reason."""
         status, reason = self.source.status, self.source.reason
         if status is not None and status != "ok" and reason:
-            return f"{cause} (source {status}: {reason})"
-        return cause
+            cause = f"{cause} (source {status}: {reason})"
+        if hold_kind(cause) == "output_invalid" and self._invalid_reason:
+            cause = f"{cause} (controller: {self._invalid_reason})"
+        note = self._bad_frame_note(now)
+        return f"{cause}; {note}" if note else cause
+
+    def _bad_frame_note(self, now: float) -> str:
+        """"N bad bearing frames in the last T s (reason n, ...)" since the newest
+        counter sample at least `BAD_FRAME_WINDOW_S` old, else the oldest ("" when
+        there were none)."""
+        current = self._bad_counts(self._snapshot("bearing", self.source))
+        since, before = (self.t_start if self.t_start is not None else now), {}
+        for i, (t, counts) in enumerate(self._samples):
+            if i == 0 or t <= now - BAD_FRAME_WINDOW_S:
+                since, before = t, counts
+        delta = {r: n - before.get(r, 0) for r, n in current.items() if n > before.get(r, 0)}
+        if not delta:
+            return ""
+        reasons = ", ".join(f"{r} {n}" for r, n in sorted(delta.items(), key=lambda kv: -kv[1]))
+        return (f"{sum(delta.values())} bad bearing frames in the last {now - since:.1f} s "
+                f"({reasons})")
+
+    def _bad_counts(self, source_counts: dict[str, int]) -> dict[str, int]:
+        """Bad frames by reason so far: the source's (`bad_frames_by_reason`) and the
+        loop's."""
+        out = bad_frames_by_reason(source_counts)
+        for reason, n in self._loop_bad.items():
+            out[reason] = out.get(reason, 0) + n
+        return out
 
     def _notify(self, text: str, fault: bool = False) -> None:
         """Tell the operator through the driver (`BaseDriver.notify`: MAVLink STATUSTEXT to
@@ -298,15 +381,18 @@ class FirmwareLoop:
             frame = self.source.poll()
             if frame is not None:
                 if not isinstance(frame, BearingFrame):
-                    raise BadFrameError(f"bearing source returned {type(frame).__name__}")
+                    raise BadFrameError(f"type: bearing source returned "
+                                        f"{type(frame).__name__}")
                 if frame.stamp > now + self.config.max_frame_age:
-                    raise BadFrameError(f"frame stamp {frame.stamp:.3f} s is in the future "
-                                        f"(now {now:.3f} s)")
+                    raise BadFrameError(f"future: frame stamp {frame.stamp:.3f} s is in the "
+                                        f"future (now {now:.3f} s)")
                 if self.frame is None or frame.stamp >= self.frame.stamp:
                     self.frame = frame
                     self._new_frame = True
         except BadFrameError as exc:
-            self.bad_frames += 1
+            reason = str(exc).split(":", 1)[0]
+            self._loop_bad[reason if reason.isidentifier() else "other"] += 1
+            self._loop_bad_total += 1
             self._event(now, "bad_frame", str(exc))
         except Exception as exc:  # noqa: BLE001
             fault = f"bearing source failed: {type(exc).__name__}: {exc}"
@@ -315,6 +401,9 @@ class FirmwareLoop:
             self.feedback = fb if isinstance(fb, BaseFeedback) else None
         except Exception as exc:  # noqa: BLE001
             fault = fault or f"driver poll failed: {type(exc).__name__}: {exc}"
+        rec = self.record
+        if rec is not None and rec.lost is not None and rec.stop_on_loss:
+            fault = fault or rec.lost
         return fault
 
     def _estop(self) -> str | None:
@@ -363,6 +452,7 @@ class FirmwareLoop:
 
         if self.stop_cause is not None and phase is not Phase.FAULT:
             if phase not in (Phase.DONE, Phase.HOLD, Phase.IDLE):
+                self.holds[hold_kind("stop requested")] += 1
                 self.phases.go(Phase.HOLD, now, f"stop requested: {self.stop_cause}")
             verdict_action, cause = "stop", self.stop_cause
             cmd = self.supervisor.zero(now, f"stop requested: {self.stop_cause}")
@@ -392,7 +482,8 @@ class FirmwareLoop:
                 cmd = self.supervisor.zero(now, verdict.cause)
             elif verdict.action == "hold":
                 if phase is not Phase.HOLD:
-                    self.phases.go(Phase.HOLD, now, self._with_source_reason(verdict.cause))
+                    self.holds[hold_kind(verdict.cause)] += 1
+                    self.phases.go(Phase.HOLD, now, self._hold_cause(now, verdict.cause))
                 self._mission_last = None
                 cmd = self.supervisor.zero(now, verdict.cause)
             else:
@@ -423,6 +514,8 @@ class FirmwareLoop:
                           estimate=self.estimate, output=output, verdict=verdict_action,
                           cause=cause)
         self._record(res)
+        if now >= self._next_sample:
+            self._sample_counters(now)
         return res
 
     def _frame_age(self, now: float) -> float | None:
@@ -480,10 +573,12 @@ class FirmwareLoop:
             self._fault(now, f"controller: {exc}")
             return out, self.supervisor.zero(now, str(exc))
         self._output_valid = bool(out.valid)
-        if not self._output_valid and out.bootstrap_timed_out:
-            self._fault(now, "controller: bootstrap ended without a usable estimate "
-                             "(bootstrap_max_duration)")
-            return out, self.supervisor.zero(now, "bootstrap timeout")
+        if not self._output_valid:
+            self._invalid_reason = next((str(k)[8:] for k in out.diagnostics
+                                         if str(k).startswith("invalid_")), None)
+        if out.fault:
+            self._fault(now, f"controller: {out.fault}")
+            return out, self.supervisor.zero(now, out.fault)
         if self.phases.phase is Phase.DONE:
             return out, self.supervisor.zero(now, "done")
         return out, self.supervisor.filter(now, out)
@@ -533,6 +628,55 @@ class FirmwareLoop:
             self.record.cycle(row)
         except Exception:
             log.exception("cannot record the cycle")
+
+    # ------------------------------------------------------------------ counters
+    def _snapshot(self, origin: str, obj) -> dict[str, int]:
+        """``obj.counter_snapshot()``; {} (logged once per origin) if it fails."""
+        try:
+            return obj.counter_snapshot()
+        except Exception as exc:  # noqa: BLE001 - counters must not stop the robot
+            if origin not in self._counter_failures:
+                self._counter_failures.add(origin)
+                log.warning("cannot read the %s counters: %s: %s", origin,
+                            type(exc).__name__, exc)
+            return {}
+
+    def own_counters(self) -> dict[str, int]:
+        """The loop's counters: cycles, overruns, missed deadlines, frames it rejected
+        (``bad_frames``, ``bad_frames_<reason>``), holds (``holds``, ``holds_<kind>``)."""
+        out = {"cycles": self.cycles, "overruns": self.overruns,
+               "missed_deadlines": self.missed_deadlines, "bad_frames": self._loop_bad_total,
+               "holds": sum(self.holds.values())}
+        out.update({f"bad_frames_{r}": n for r, n in self._loop_bad.items()})
+        out.update({f"holds_{k}": n for k, n in self.holds.items()})
+        return out
+
+    def counter_totals(self) -> dict[str, int]:
+        """Every counter so far, named by origin: ``bearing.*`` (the source), ``base.*``
+        (the driver), ``record.*`` (the run record), ``loop.*`` (`own_counters`). Copies
+        a few dicts: about once per second, not per cycle."""
+        out: dict[str, int] = {}
+        parts = (("bearing", self.source), ("base", self.driver), ("record", self.record))
+        for origin, obj in parts:
+            if obj is not None:
+                out.update({f"{origin}.{k}": v for k, v in self._snapshot(origin, obj).items()})
+        out.update({f"loop.{k}": v for k, v in self.own_counters().items()})
+        return out
+
+    def _sample_counters(self, now: float) -> dict[str, int]:
+        """Sample the counters: the source's bad frames (`bad_frames`, hold causes) and a
+        /tt1d/counters message of the record. Returns `counter_totals`."""
+        self._next_sample = now + COUNTER_PERIOD_S - 1e-9
+        totals = self.counter_totals()
+        source = {k[8:]: v for k, v in totals.items() if k.startswith("bearing.")}
+        self._source_bad = sum(bad_frames_by_reason(source).values())
+        self._samples.append((now, self._bad_counts(source)))
+        if self.record is not None:
+            try:
+                self.record.counter_sample(now - (self.t_start or 0.0), totals)
+            except Exception:  # as in _record
+                log.exception("cannot record the counters")
+        return totals
 
     # ------------------------------------------------------------------ real time
     def run(self, max_cycles: int | None = None) -> LoopResult:
@@ -601,18 +745,22 @@ class FirmwareLoop:
         timing = {"jitter": self.jitter.summary_ms(), "compute": self.compute.summary_ms(),
                   "overruns": self.overruns, "missed_deadlines": self.missed_deadlines,
                   "rate_hz": self.config.rate_hz}
+        counters = self._sample_counters(now)
+        bad_by_reason = self._samples[-1][1]
         res = LoopResult(result=result, final_phase=self.phases.phase,
                          fault=self.supervisor.fault, stop_cause=self.stop_cause,
                          cycles=self.cycles, overruns=self.overruns,
                          missed_deadlines=self.missed_deadlines,
-                         transitions=list(self.phases.history), timing=timing)
+                         transitions=list(self.phases.history), timing=timing,
+                         counters=counters, bad_frames=self.bad_frames)
         if self.record is not None and not self.record.closed:
             self._event(now, "end", f"run ended: {result}", result=result)
             summary = {
                 "result": result, "exit_code": res.exit_code, "final_phase": str(res.final_phase),
                 "fault": res.fault, "stop_cause": res.stop_cause, "cycles": res.cycles,
                 "duration_s": now - (self.t_start if self.t_start is not None else now),
-                "bad_frames": self.bad_frames, "timing": timing,
+                "bad_frames": self.bad_frames, "bad_frames_by_reason": bad_by_reason,
+                "counters": counters, "timing": timing,
                 "timing_histograms": {"jitter": self.jitter.histogram(),
                                       "compute": self.compute.histogram()},
                 "transitions": [{"t": tr.t - (self.t_start or 0.0), "from": str(tr.source),
@@ -624,4 +772,6 @@ class FirmwareLoop:
                 self.record.close(summary)
             except Exception:
                 log.exception("cannot close the run record")
+            res.counters.update({f"record.{k}": v
+                                 for k, v in self.record.counter_snapshot().items()})
         return res

@@ -6,7 +6,8 @@ the context has (the ``run.mcap`` writer, a live WebSocket server) receive them.
 called from one thread, the record's writer, never from the loop. Per cycle: cmd_vel,
 tensor, control, timing, diagnostics, and with a true pose truth and tf; per new bearing
 frame, at most every `FRAME_PERIOD_S`: bearings and their rays; periodically: the scene
-(landmarks, target), the true path and a camera image. Non-finite numbers go out as null.
+(landmarks, target), the true path and a camera image; about once per second the loop's
+counters. Non-finite numbers go out as null.
 """
 
 from __future__ import annotations
@@ -294,6 +295,18 @@ class TelemetryPublisher:
         data = self.image_encoder(image.image)
         self._log("/tt1d/camera", CompressedImage(timestamp=self._stamp(ns), frame_id="camera",
                                                   data=data, format="jpeg"), ns)
+
+    # ------------------------------------------------------------------ counters
+    def counters(self, sample: dict) -> None:
+        """A /tt1d/counters message from the loop's sample ``{"t": s, "counters":
+        {"origin.name": n}}``: the names grouped by origin (``bearing``, ``base``,
+        ``loop``, ``record``)."""
+        t = sample.get("t")
+        groups: dict[str, dict] = {}
+        for name, n in sample.get("counters", {}).items():
+            origin, _, key = str(name).partition(".")
+            groups.setdefault(origin, {})[key or origin] = int(n)
+        self._log("/tt1d/counters", _encode({"t": finite(t), **groups}).encode(), self._ns(t))
 
     # ------------------------------------------------------------------ events
     def event(self, event: dict) -> None:

@@ -90,6 +90,15 @@ DIAGNOSTICS = _schema("tt1d.Diagnostics", "phase, supervisor and inputs", {
     "bad_frames": _doc(INTEGER, "malformed frames so far"),
 })
 
+COUNTER_GROUP = {"type": "object", "additionalProperties": {"type": "integer"}}
+COUNTERS = {"type": "object", "title": "tt1d.Counters",
+            "description": "counters so far, by origin (names: docs/runtime.md, Counters)",
+            "properties": {"t": _doc(NUMBER, "loop time since the run started, s"),
+                           "bearing": _doc(COUNTER_GROUP, "the bearing source's counters"),
+                           "base": _doc(COUNTER_GROUP, "the base driver's counters"),
+                           "loop": _doc(COUNTER_GROUP, "the loop's counters"),
+                           "record": _doc(COUNTER_GROUP, "the run record's counters")}}
+
 PHASE = {"type": "object", "title": "tt1d.Phase", "description": "a phase transition",
          "properties": {"t": _doc(NUMBER, "loop time since the run started, s"),
                         "from": STRING, "to": STRING, "cause": STRING}}
@@ -128,6 +137,7 @@ TOPICS: tuple[Topic, ...] = (
     Topic("/tt1d/timing", TIMING, "every cycle"),
     Topic("/tt1d/diagnostics", DIAGNOSTICS, "every cycle"),
     Topic("/tt1d/phase", PHASE, "every phase transition"),
+    Topic("/tt1d/counters", COUNTERS, "every second"),
     Topic("/tt1d/log", fgc.LogChannel, "every event (phase, fault, overrun, ...)"),
     Topic("/tt1d/bearings", BEARINGS, "new bearing frames, at most 10 Hz"),
     Topic("/tt1d/truth", fgc.PoseInFrameChannel, "every cycle with a true pose (simulation)"),

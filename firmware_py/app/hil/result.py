@@ -42,7 +42,7 @@ def verdict(sc, loop_result: str, pose) -> dict:
 
 
 def loop_summary(result, loop, loop_time: float | None) -> dict:
-    """The loop's side of the summary: result, phase, fault, cycles, timing and the
+    """The loop's side of the summary: result, phase, fault, cycles, timing, counters and the
     phase transitions (t: simulated s since the loop started)."""
     return {
         "loop_result": result.result,
@@ -52,6 +52,7 @@ def loop_summary(result, loop, loop_time: float | None) -> dict:
         "loop_time_s": loop_time,
         "cycles": result.cycles,
         "timing": dict(result.timing),
+        "counters": dict(result.counters),
         "transitions": [{"t": tr.t - (loop.t_start or 0.0), "from": str(tr.source),
                          "to": str(tr.target), "cause": tr.cause}
                         for tr in result.transitions],
