@@ -32,11 +32,18 @@ down, the fault latched, and reconnection is attempted every ``reconnect_interva
 a background thread so the loop never blocks (python-can's socketcand connect retries
 for 10 s; a TCP probe with ``connect_timeout`` runs first so a refused port fails fast).
 After a reconnection the driver is idle: `arm` again to drive.
+
+A lost bus is one log line: the fault (``CAN bus lost: CanError: Failed to receive: ...``,
+logged by the supervisor), counted in ``bus_lost``. python-can's socketcand client logs
+the same failure itself at ERROR, with the whole traceback in the message, before it
+raises it; `quiet_python_can` (installed by the driver and `make_bus`) drops those
+records.
 """
 
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
 import socket
 import threading
@@ -63,6 +70,34 @@ class RobotGeometry(Protocol):
     right_wheel_direction: int
 
 
+#: python-can loggers whose "Failed to receive" records repeat the error they raise.
+PYTHON_CAN_LOGGERS = ("can.interfaces.socketcand.socketcand",)
+
+
+class _RaisedAnyway(logging.Filter):
+    """Drops python-can's "Failed to receive" records and any with a traceback in the
+    message: the error is raised as well, and the driver reports it in one line."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        try:
+            text = record.getMessage()
+        except Exception:  # noqa: BLE001 - a malformed record is left to logging
+            return True
+        return not (text.startswith("Failed to receive")
+                    or "Traceback (most recent call last)" in text)
+
+
+_RAISED_ANYWAY = _RaisedAnyway()
+
+
+def quiet_python_can() -> None:
+    """Install the filter on `PYTHON_CAN_LOGGERS` (idempotent)."""
+    for name in PYTHON_CAN_LOGGERS:
+        logger = logging.getLogger(name)
+        if _RAISED_ANYWAY not in logger.filters:
+            logger.addFilter(_RAISED_ANYWAY)
+
+
 def _probe_socketcand(host: str, port: int, timeout: float) -> None:
     """Connect, expect ``< hi >`` within timeout, close. Raises OSError / DriverError."""
     with socket.create_connection((host, port), timeout=timeout) as sock:
@@ -74,6 +109,7 @@ def _probe_socketcand(host: str, port: int, timeout: float) -> None:
 
 def make_bus(config: CanTransportConfig) -> can.BusABC:
     """Open the python-can bus described by config (blocking, bounded for socketcand)."""
+    quiet_python_can()
     if config.interface == "socketcand":
         _probe_socketcand(config.host, config.port, config.connect_timeout)
         return can.Bus(interface="socketcand", channel=config.channel, host=config.host,
@@ -139,6 +175,7 @@ class OdriveCanDriver(BaseDriver):
         self._pending: tuple[can.BusABC | None, BaseException | None] | None = None
         self._lock = threading.Lock()
         self._closed = False
+        quiet_python_can()
 
     # connection ---------------------------------------------------------------------
 

@@ -24,7 +24,9 @@ truth: `BaseNode.status`) at ``--status-rate`` Hz, ``exit`` (the same fields, th
 and the server's statistics). Time runs ``node.time_scale`` times faster than the wall
 (`firmware_py.core.clock.ScaledClock`, counting from 0); ``--duration`` and every period
 and rate are simulated. SIGTERM/SIGINT: clean exit; SIGUSR1: heartbeats off/on (to test the
-controller's heartbeat timeout).
+controller's heartbeat timeout). A lost stdout (the harness gone) does not stop it: it
+serves ``--orphan-timeout`` more seconds, so the axes' watchdog stops the wheels, and
+hands the harness's directory over at exit (`hil_sim.handoff`).
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ from pathlib import Path
 
 import can
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, Field, ValidationError
 
 from drivers import cansimple as cs
 from drivers.bearing_udp import BearingUdpSender
@@ -51,11 +53,13 @@ from drivers.odrive_can import make_bus
 from firmware_py.core.clock import MAX_TIME_SCALE, ScaledClock, TimeScale
 from firmware_py.core.kinematics import body_velocity
 from firmware_py.core.robot import RobotConfig
-from firmware_py.core.schema import ConfigError, read_yaml
+from firmware_py.core.schema import STRICT, ConfigError, read_yaml
 from firmware_py.vision.target_view import save_target_view
-from hil_sim.cli_args import loopback_address, parse_pose, positive
+from hil_sim.cli_args import key_file, loopback_address, parse_pose, positive
 from hil_sim.config import PlantConfig, SensorConfig, WorldConfig
 from hil_sim.events import emit, truth_fields
+from hil_sim.handoff import Orphan
+from hil_sim.handoff import add_arguments as add_harness_arguments
 from hil_sim.odrive_axis import AxisConfig, OdriveAxis, firmware_model
 from hil_sim.plant import Unicycle
 from hil_sim.sensor import BearingSensor
@@ -81,7 +85,7 @@ class CanNodeConfig(BaseModel):
     time_scale:       simulated seconds per wall second (`check_time_scale`).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     heartbeat_period: float = Field(default=0.1, gt=0.0, le=10.0)
     encoder_period: float = Field(default=0.01, gt=0.0, le=10.0)
@@ -99,7 +103,7 @@ class CanNodeConfig(BaseModel):
 class NodeFileConfig(BaseModel):
     """A node YAML file: sections ``can``, ``robot``, ``node``, ``plant``, ``world``, ``sensor``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     can: CanTransportConfig = CanTransportConfig()
     robot: RobotConfig = RobotConfig()
@@ -294,6 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--outlier-ratio", type=float)
     p.add_argument("--bearing-udp", help="HOST:PORT to publish bearing frames to")
     p.add_argument("--bearing-rate", type=float, help="Hz")
+    p.add_argument("--bearing-key-file", dest="bearing_key", type=key_file, metavar="PATH",
+                   help="tag bearing frames with the HMAC-SHA256 key in this file")
     p.add_argument("--truth-udp", metavar="HOST:PORT", type=loopback_address,
                    help="simulator only: stream the true pose (hil_sim.truth_udp) for the "
                         "rendered camera of `tt1d hil --camera rendered`")
@@ -313,6 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--target-view", type=Path,
                    help="write the target view (measured at the origin, heading 0; no "
                         "outliers) as a firmware_py.app.config target view JSON file")
+    add_harness_arguments(p)
     return p
 
 
@@ -380,6 +387,14 @@ def _fail(error: str, event: str = "fault") -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    orphan = Orphan.from_args(args)
+    try:
+        return _main(args, orphan)
+    finally:
+        orphan.finish()
+
+
+def _main(args: argparse.Namespace, orphan: Orphan) -> int:
     try:
         cfg = load_config(args)
     except (OSError, ValueError) as exc:
@@ -409,7 +424,8 @@ def main(argv: list[str] | None = None) -> int:
                  if args.truth_log else None)
         cmds = (csv.writer(stack.enter_context(open(args.cmd_log, "w", newline="")))
                 if args.cmd_log else None)
-        return _serve(args, cfg, can_cfg, bus, server, stack, truth=truth, cmds=cmds)
+        return _serve(args, cfg, can_cfg, bus, server, stack, truth=truth, cmds=cmds,
+                      orphan=orphan)
 
 
 def _shutdown(bus: can.BusABC) -> None:
@@ -418,9 +434,11 @@ def _shutdown(bus: can.BusABC) -> None:
 
 
 def _serve(args: argparse.Namespace, cfg: NodeFileConfig, can_cfg: CanTransportConfig,
-           bus: can.BusABC, server, stack: contextlib.ExitStack, *, truth, cmds) -> int:
-    """Run the node on ``bus`` until SIGTERM/SIGINT, ``--duration`` (simulated s) or a bus
-    error; the ``exit`` event is printed in every case. ``truth`` / ``cmds``: CSV writers
+           bus: can.BusABC, server, stack: contextlib.ExitStack, *, truth, cmds,
+           orphan: Orphan) -> int:
+    """Run the node on ``bus`` until SIGTERM/SIGINT, ``--duration`` (simulated s), the
+    orphan timeout after stdout was lost (``orphan``) or a bus error; the ``exit`` event
+    is printed in every case. ``truth`` / ``cmds``: CSV writers
     of the ground-truth and command logs (None: off); outputs close with ``stack``.
     Returns the exit code."""
     ncfg = cfg.node
@@ -433,13 +451,17 @@ def _serve(args: argparse.Namespace, cfg: NodeFileConfig, can_cfg: CanTransportC
         save_target_view(args.target_view, sensor.measure((0.0, 0.0, 0.0), outliers=False))
     sender = None
     if ncfg.bearing_port is not None and ncfg.bearing_rate > 0:
-        sender = BearingUdpSender(ncfg.bearing_host, ncfg.bearing_port)
+        sender = BearingUdpSender(ncfg.bearing_host, ncfg.bearing_port, key=args.bearing_key)
         stack.callback(sender.close)
     truth_out = None
     if args.truth_udp:
         truth_out = TruthPoseSender(*args.truth_udp)
         stack.callback(truth_out.close)
-    record = _Recorder(args.record_can)
+    try:
+        record = _Recorder(args.record_can)
+    except (OSError, ValueError) as exc:   # python-can: unknown suffix, unwritable path
+        _fail(f"cannot record the bus to {args.record_can}: {exc}", "bad_config")
+        return 2
     stack.callback(record.stop)
     if truth:
         truth.writerow(list(node.snapshot().keys()))
@@ -477,7 +499,7 @@ def _serve(args: argparse.Namespace, cfg: NodeFileConfig, can_cfg: CanTransportC
     try:
         while running[0]:
             now = clock.now()
-            if now > duration:
+            if now > duration or orphan.expired(now):
                 break
             wait = min(node._next_enc, node._next_hb, next_bearing) - now
             received = []  # (frame, wall receive time, bus stamp)

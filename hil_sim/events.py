@@ -15,13 +15,23 @@ transport: CAN: body and wheel velocities, axis states and errors (``exit`` also
 ``counters``, ``server``); MAVLink: ``mode``, ``armed``, velocities, targets (``exit``
 also the vehicle's counters). The vehicle adds ``ack`` and ``statustext``. Units: m, rad,
 simulated s.
+
+A broken stdout (EPIPE: the reader, e.g. the `tt1d hil` controller, is gone) is not an
+error of the simulator: `emit` says so once on stderr, points stdout at /dev/null and
+writes every further event on stderr (the simulator's log file under `tt1d hil`);
+`stdout_lost` tells the main loops, which then run on to their orphan timeout
+(`hil_sim.handoff`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
 import sys
+
+_lost: list[str] = []     # why stdout was lost (empty: it works)
 
 
 def format_event(event: str, **fields) -> str:
@@ -30,8 +40,36 @@ def format_event(event: str, **fields) -> str:
 
 
 def emit(event: str, **fields) -> None:
-    """Print one event line on stdout and flush it."""
-    print(format_event(event, **fields), file=sys.stdout, flush=True)
+    """Print one event line on stdout and flush it; once stdout is lost (`stdout_lost`),
+    on stderr. Never raises for a broken stream."""
+    line = format_event(event, **fields)
+    if not _lost:
+        try:
+            print(line, file=sys.stdout, flush=True)
+            return
+        except (OSError, ValueError) as exc:   # EPIPE, or stdout closed
+            _lose_stdout(exc)
+    with contextlib.suppress(OSError, ValueError):
+        print(line, file=sys.stderr, flush=True)
+
+
+def stdout_lost() -> str | None:
+    """Why the event stream's stdout broke (e.g. ``BrokenPipeError: [Errno 32] Broken
+    pipe``), or None while it works."""
+    return _lost[0] if _lost else None
+
+
+def _lose_stdout(exc: BaseException) -> None:
+    """Remember why, say it once on stderr, and point file descriptor 1 at /dev/null so
+    that buffered output and the interpreter's exit flush no longer fail."""
+    _lost.append(f"{type(exc).__name__}: {exc}")
+    with contextlib.suppress(OSError, ValueError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    with contextlib.suppress(OSError, ValueError):
+        print(f"events: stdout lost ({_lost[0]}): its reader is gone; events go to stderr "
+              f"from here on", file=sys.stderr, flush=True)
 
 
 def parse_event(line: str) -> dict | None:

@@ -58,9 +58,11 @@ from drivers.mavlink_protocol import (
 from drivers.mavlink_tlog import TlogWriter
 from firmware_py.core.clock import MAX_TIME_SCALE, ScaledClock, check_time_scale
 from firmware_py.vision.target_view import save_target_view
-from hil_sim.cli_args import geodetic, loopback_address, non_negative, positive
+from hil_sim.cli_args import geodetic, key_file, loopback_address, non_negative, positive
 from hil_sim.config import PAPER_SCENE, HomeConfig, SensorConfig
 from hil_sim.events import emit
+from hil_sim.handoff import Orphan
+from hil_sim.handoff import add_arguments as add_harness_arguments
 from hil_sim.mavlink_streams import MessageSchedule, global_position
 from hil_sim.rover_model import MavlinkVehicleConfig, RoverModel
 from hil_sim.scenario import Scenario, load_scenario
@@ -476,6 +478,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "'bearing TX_TIME SEQ' per bearing frame (monotonic s; bench)")
     ap.add_argument("--bearings-out", default=None, metavar="HOST:PORT")
     ap.add_argument("--bearing-rate", type=float, default=50.0)
+    ap.add_argument("--bearing-key-file", dest="bearing_key", type=key_file, metavar="PATH",
+                    help="tag bearing frames with the HMAC-SHA256 key in this file")
     ap.add_argument("--bearing-noise-deg", type=float, default=0.0)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--duration", type=positive, default=600.0,
@@ -496,6 +500,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--target-view", default=None, metavar="FILE",
                     help="write the target view of the scene (noise-free, at the origin, "
                          "heading 0) as a tt1d target view JSON file (the teach step)")
+    add_harness_arguments(ap)
     return ap
 
 
@@ -582,7 +587,8 @@ def _scene_outputs(args: argparse.Namespace, setup: VehicleSetup, clock: ScaledC
             save_target_view(args.target_view, target)
     if args.bearings_out:
         host, port = args.bearings_out.rsplit(":", 1)
-        sender = _LoggingSender(BearingUdpSender(host, int(port)), clock.now, bearing_log)
+        sender = _LoggingSender(BearingUdpSender(host, int(port), key=args.bearing_key),
+                                clock.now, bearing_log)
         stack.callback(sender.close)
     if args.truth_udp:
         truth_out = TruthPoseSender(*args.truth_udp)
@@ -593,10 +599,18 @@ def _scene_outputs(args: argparse.Namespace, setup: VehicleSetup, clock: ScaledC
 def main(argv=None) -> int:
     """Run the simulated ArduPilot Rover as a process. Prints the event protocol of
     hil_sim.events on stdout (ready, status at --status-rate Hz, ack, statustext, exit);
-    exits after --duration s or on SIGTERM/SIGINT. Time runs --time-scale times faster
-    than the wall (every duration and rate is simulated); at scale 1 it is the system
-    monotonic clock."""
+    exits after --duration s, on SIGTERM/SIGINT or --orphan-timeout s after its stdout was
+    lost (`hil_sim.handoff`). Time runs --time-scale times faster than the wall (every
+    duration and rate is simulated); at scale 1 it is the system monotonic clock."""
     args = build_parser().parse_args(argv)
+    orphan = Orphan.from_args(args)
+    try:
+        return _main(args, orphan)
+    finally:
+        orphan.finish()
+
+
+def _main(args: argparse.Namespace, orphan: Orphan) -> int:
     try:
         setup = load_setup(args)
     except ValueError as exc:  # ScenarioError and pydantic's ValidationError included
@@ -612,7 +626,11 @@ def main(argv=None) -> int:
                                  bearing_rate=setup.bearing_rate, truth_out=truth_out,
                                  truth_rate=args.truth_rate)
         stack.callback(vehicle.close)
-        should_stop = _stop_on_signals()
+        signalled = _stop_on_signals()
+
+        def should_stop() -> bool:
+            return signalled() or orphan.expired(clock.now())
+
         try:
             vehicle.open()
         except Exception as exc:  # noqa: BLE001 - any failure to open the link ends the process

@@ -12,7 +12,8 @@ Writes PNG files into ``RUN_DIR/plots`` (or ``--out``):
 with the phases shaded in the time plots. The data come from ``telemetry.csv``, or from
 ``run.mcap`` when that is all there is (RUN_DIR may also be the ``.mcap`` file itself;
 a file cut short by a crash is plotted up to the cut, with a warning). Exit 0, or 2 for
-a missing / unreadable run directory or MCAP file.
+a missing / unreadable run directory or MCAP file or an output directory that cannot be
+written (checked before plotting).
 """
 
 from __future__ import annotations
@@ -68,6 +69,13 @@ def load_columns(run_dir) -> tuple[dict[str, list], str | None]:
                             f"{MCAP_NAME})")
 
 
+def plots_dir(run_dir) -> Path:
+    """Where the plots of ``run_dir`` go without ``--out``: ``RUN_DIR/plots`` (beside
+    the MCAP file when ``run_dir`` is one)."""
+    run_dir = Path(run_dir)
+    return (run_dir if run_dir.is_dir() else run_dir.parent) / "plots"
+
+
 def render(run_dir, out_dir=None, cols: dict[str, list] | None = None) -> list[Path]:
     """Render every plot of a run directory (``cols``: its telemetry columns, default
     `load_columns`); returns the files written."""
@@ -82,7 +90,7 @@ def render(run_dir, out_dir=None, cols: dict[str, list] | None = None) -> list[P
     if cols is None:
         cols, _ = load_columns(run_dir)
     base = run_dir if run_dir.is_dir() else run_dir.parent
-    out = Path(out_dir) if out_dir else base / "plots"
+    out = Path(out_dir) if out_dir else plots_dir(run_dir)
     out.mkdir(parents=True, exist_ok=True)
     t = np.asarray(cols.get("t", []), dtype=float)
     phase = list(cols.get("phase", []))
@@ -193,10 +201,14 @@ def render(run_dir, out_dir=None, cols: dict[str, list] | None = None) -> list[P
 
 
 def report_main(args) -> int:
+    from firmware_py.app.output_paths import OutputPathError, check_output_dir
+
     run_dir = Path(args.run_dir)
     try:
+        if args.out:
+            check_output_dir(args.out, "--out")
         cols, warning = load_columns(run_dir)
-    except FileNotFoundError as exc:
+    except (FileNotFoundError, OutputPathError) as exc:
         print(str(exc), file=sys.stderr)
         return 2
     except (OSError, ValueError) as exc:
@@ -204,10 +216,19 @@ def report_main(args) -> int:
         return 2
     if warning:
         print(f"{run_dir}: warning: {warning}", file=sys.stderr)
+    out = Path(args.out) if args.out else plots_dir(run_dir)
     try:
-        files = render(run_dir, args.out, cols)
-    except (OSError, ValueError) as exc:
-        print(f"{run_dir}: cannot read the run record: {exc}", file=sys.stderr)
+        if not args.out:
+            check_output_dir(out, "plots directory")
+        files = render(run_dir, out, cols)
+    except OutputPathError as exc:
+        print(f"{exc} (choose another with --out)", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"{out}: cannot write the plots: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:
+        print(f"{run_dir}: cannot plot the run record: {exc}", file=sys.stderr)
         return 2
     for f in files:
         print(f)

@@ -10,8 +10,11 @@
   closed, exit 0; SIGUSR1: e-stop (latched fault, exit 1);
 * ``--live [HOST:PORT]``: the run record's channels served to Foxglove over WebSocket
   (`firmware_py.app.live`; 127.0.0.1:8765 by default), stopped after the run;
+* a run record that cannot be written (``logging.on_write_error: stop``, the default):
+  zero, fault "record lost: disk full" (or the error), summary finalised if possible,
+  exit 1 with the message;
 * exit codes: 0 done or stopped by a signal, 1 fault or error (also: the live server
-  cannot bind), 2 bad configuration (also: ``--live`` without a run record).
+  cannot bind, the record lost), 2 bad configuration (also: ``--live`` without a run record).
 """
 
 from __future__ import annotations
@@ -118,6 +121,14 @@ def run_main(args) -> int:
         return 2
     if args.run_root:
         cfg.logging.root_dir = args.run_root
+    if cfg.logging.record:
+        from firmware_py.app.output_paths import OutputPathError, check_output_dir
+        try:
+            check_output_dir(cfg.logging.root_dir,
+                             "--run-root" if args.run_root else "logging.root_dir")
+        except OutputPathError as exc:
+            print(f"tt1d run: {exc}", file=sys.stderr)
+            return 2
     setup_logging(cfg.logging.level, journald=args.journald)
     lock = InstanceLock(cfg.logging.lock_file)
     try:
@@ -171,6 +182,9 @@ def run_main(args) -> int:
             x, z, phi = built.transport.truth()
             log.info("simulated final pose: x %.4f m, z %.4f m, phi %.3f deg", x, z,
                      phi * 57.29577951308232)
+        if built.record is not None and built.record.lost and built.record.stop_on_loss:
+            print(f"tt1d run: {built.record.lost} ({built.record.path})", file=sys.stderr)
+            return 1
         return result.exit_code
     finally:
         for sig, old in old_handlers.items():

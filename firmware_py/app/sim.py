@@ -94,6 +94,7 @@ def command_line(args, sc: Scenario, workdir: Path) -> list[str]:
         can=cfg.transport.can.model_dump(mode="json") if sc.transport == "can" else {},
         endpoints=endpoints, duration=None if sc.transport == "can" else FOREVER,
         record=str(Path(args.record).resolve()) if args.record else None)
+    cmd += ["--harness-dir", str(workdir)]     # removed by the simulator if we are killed
     for conn in args.gcs_connection:
         cmd += ["--gcs-connection", conn]
     if args.home:

@@ -11,7 +11,9 @@ chattering rate (sign changes of v and w per simulated second); `--json` prints 
 object instead. ``--record DIR`` writes a run record under DIR (``<date-time>-simulate/``:
 telemetry.csv, events.jsonl, run.mcap, summary.json; `firmware_py.app.sim_record`) for
 ``tt1d report`` and Foxglove. Exit code 0: success, 1: the run failed (not done, or
-outside the success tolerances), 2: bad usage or configuration.
+outside the success tolerances; also: the figures could not be written), 2: bad usage or
+configuration, or an unwritable ``--plot`` / ``--record`` directory (checked before the
+run).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import sys
 from pydantic import BaseModel, ValidationError
 
 from firmware_py.app.config import validate_config
+from firmware_py.app.output_paths import check_output_dir
 from firmware_py.app.sim_record import SimRecorder
 from firmware_py.app.usage import UsageError
 from firmware_py.core.control import ControllerConfig
@@ -147,6 +150,9 @@ def report_text(r: SimulationResult) -> str:
 def main(args) -> int:
     try:
         s = configure(args)
+        for option, path in (("--plot", args.plot), ("--record", args.record)):
+            if path:
+                check_output_dir(path, option)
     except UsageError as exc:
         print(f"tt1d simulate: {exc}", file=sys.stderr)
         return 2
@@ -163,7 +169,12 @@ def main(args) -> int:
         recorder.close(r)
     if args.plot:
         from firmware_py.app.plots import write_figures
-        write_figures([r], args.plot)
+        try:
+            write_figures([r], args.plot)
+        except OSError as exc:
+            print(f"tt1d simulate: --plot {args.plot}: cannot write the figures: "
+                  f"{exc.strerror or exc}", file=sys.stderr)
+            return 1
     if args.json:
         print(json.dumps(r.to_dict()))
     else:

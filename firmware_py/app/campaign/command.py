@@ -43,6 +43,7 @@ from firmware_py.app.campaign.reproduce import simulate_command, simulate_config
 from firmware_py.app.campaign.spec import SpecError, bundled_campaigns, expand, load_spec
 from firmware_py.app.campaign.store import CampaignDir, write_atomic
 from firmware_py.app.campaign.summary import summarise, text_lines
+from firmware_py.app.output_paths import check_output_dir
 from firmware_py.app.usage import UsageError
 from hil_sim.cli_args import count
 
@@ -113,6 +114,7 @@ def campaign_main(args, clock: Callable[[], float] = time.monotonic) -> int:
     keys = [r.key(settings) for r in runs]
     store = CampaignDir(args.out)
     try:
+        check_output_dir(args.out, "--out")
         store.prepare(spec, args.force)
     except UsageError as exc:
         return _fail(str(exc))

@@ -30,9 +30,13 @@ sees either.
 Writes the run record (``<run-root>/<date-time>-hil/``: the loop's record plus
 ``scenario.yaml``, ``hil.json`` with the final error, the simulator's ground-truth log,
 target view, stdout and stderr), prints the final error (``--json``: one JSON object on
-stdout instead). Exit code 0: done within the scenario's tolerances (3 cm, 1 deg by
-default), 1: anything else (fault, timeout, out of tolerance), 2: bad usage or bad
-scenario/configuration.
+stdout instead). When a file cannot go into the record (disk full) the result is still
+printed and the work directory with the simulator's logs is kept (its path printed).
+Output paths (``--record``, ``--run-root``) are checked before anything starts.
+Exit code 0: done within the scenario's tolerances (3 cm, 1 deg by default), 1: anything
+else (fault, timeout, out of tolerance, the simulator failed), 2: bad usage or bad
+scenario/configuration, an unwritable output path, or the simulator refused its
+arguments.
 """
 
 from __future__ import annotations
@@ -71,7 +75,10 @@ def hil_main(args) -> int:
     else:
         print(format_result(summary), flush=True)
         if summary.get("run_dir"):
-            print(f"run record: {summary['run_dir']}", flush=True)
+            incomplete = " (incomplete)" if summary.get("record_errors") else ""
+            print(f"run record{incomplete}: {summary['run_dir']}", flush=True)
+        if summary.get("work_dir_kept"):
+            print(f"simulator logs kept in {summary['work_dir_kept']}", flush=True)
     return code
 
 

@@ -46,12 +46,24 @@ class SimTruth:
 
 
 def file_tail(handle, path: Path, n: int) -> str:
-    """The last n characters of a child's log file (flushed first); "" when unreadable."""
+    """The last n characters of a child's log file (flushed first unless closed); ""
+    when unreadable."""
     try:
-        handle.flush()
+        if not handle.closed:
+            handle.flush()
         return path.read_text(encoding="utf-8", errors="replace")[-n:].strip()
-    except OSError:
+    except (OSError, ValueError):
         return ""
+
+
+class SimulatorStartError(RuntimeError):
+    """The simulator did not come up; the message has its own reason (its ``bad_config``
+    or ``fault`` event, else the tail of its stderr). ``bad_config``: it refused its
+    arguments or files (exit code 2)."""
+
+    def __init__(self, message: str, bad_config: bool = False):
+        super().__init__(message)
+        self.bad_config = bad_config
 
 
 class SimulatorProcess:
@@ -120,16 +132,25 @@ class SimulatorProcess:
                     self.truth.statustext.append(event.get("text"))
 
     def wait_ready(self, timeout: float) -> dict:
-        """The ready event; raises RuntimeError when the simulator exits or does not come
-        up within ``timeout`` (wall s)."""
-        if not self._ready.wait(timeout) or self.truth.ready is None:
-            self.kill()
+        """The ready event; raises `SimulatorStartError` when the simulator exits or does
+        not come up within ``timeout`` (wall s), with its own reason."""
+        ended = self._ready.wait(timeout)     # ready, or its stdout closed (it exits)
+        if not ended or self.truth.ready is None:
+            code = None
+            if ended:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    code = self.proc.wait(5.0)
+            self.kill()             # its stdout read to the end, its stderr complete
             with self._lock:
-                errors = [e.get("error") for e in self.truth.events
+                errors = [e for e in self.truth.events
                           if e["event"] in ("bad_config", "fault")]
-            why = errors[-1] if errors else self.stderr_tail()
-            raise RuntimeError(f"simulator did not start within {timeout:g} s "
-                               f"(exit code {self.proc.poll()}): {why}")
+            why = (str(errors[-1].get("error")) if errors
+                   else self.stderr_tail() or "(nothing on its stderr)")
+            when = (f"exited during start-up (exit code {code})" if code is not None
+                    else f"did not start within {timeout:g} s")
+            raise SimulatorStartError(
+                f"the simulator {when}: {why}",
+                bad_config=bool(errors) and errors[-1]["event"] == "bad_config")
         return self.truth.ready
 
     def stderr_tail(self, n: int = 800) -> str:

@@ -9,6 +9,13 @@
 4. `HilRun.run_loop`: the loop and the monitor thread until done, fault or stop;
 5. `HilRun.stop_simulator`: the base comes to rest, the simulator's final report;
 6. `HilRun.summarise`, `artefacts.save_run_record`: verdict, summary, run record.
+
+The work directory (the simulator's files and working directory) is removed by `close`
+unless a file could not be saved into the run record: then it is kept and its path is
+in the summary (``work_dir_kept``). If this process dies without `close` (SIGKILL), the
+simulator serves on, lets its base watchdog stop the wheels, then moves the files
+listed in ``handoff.json`` into the run record and removes the directory itself
+(`hil_sim.handoff`).
 """
 
 from __future__ import annotations
@@ -25,7 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from firmware_py.app.hil.artefacts import save_run_record
+from firmware_py.app.hil.artefacts import keep_files, save_in_workdir, save_run_record
 from firmware_py.app.hil.controller_config import (
     controller_config_data,
     patch_config,
@@ -41,11 +48,13 @@ from firmware_py.app.hil.processes import (
     READY_TIMEOUT,
     RouterProcess,
     SimulatorProcess,
+    SimulatorStartError,
     free_udp_port,
 )
 from firmware_py.app.hil.result import final_truth, loop_summary, verdict
 from firmware_py.app.hil.simulator_command import kernel_can_unavailable, simulator_args
 from firmware_py.app.live import LiveError, start_live
+from firmware_py.app.output_paths import check_output_dir, check_output_file
 from firmware_py.app.rendered import build_rendered_source
 from firmware_py.app.usage import UsageError
 from firmware_py.app.wiring import build_loop, make_clock
@@ -62,7 +71,12 @@ JPEG_QUALITY = 80
 
 
 class _RunError(Exception):
-    """A run that cannot go on (exit code 1); the message is the summary's ``error``."""
+    """A run that cannot go on; the message is the summary's ``error``, ``code`` the
+    exit code (1; 2 when the simulator refused its arguments)."""
+
+    def __init__(self, message: str, code: int = 1):
+        super().__init__(message)
+        self.code = code
 
 
 def encode_jpeg(image: np.ndarray) -> bytes:
@@ -145,7 +159,10 @@ def plan_run(args) -> RunPlan:
         if router_cmd is None:
             raise UsageError("mavproxy: MAVProxy is not installed (python3 -m pip install "
                              "--no-deps mavproxy; see .ci/run)")
-    record = str(Path(args.record).resolve()) if args.record else None
+    record = str(check_output_file(args.record, "--record").resolve()) if args.record else None
+    if cfg.logging.record:
+        check_output_dir(cfg.logging.root_dir, "--run-root" if args.run_root
+                         else f"logging.root_dir ({cfg_source})")
     if args.live is not None and not cfg.logging.record:
         raise UsageError("--live needs the run record (logging.record: true)")
     return RunPlan(sc, data, cfg_source, cfg, bearing_port, mavlink_port, router_cmd,
@@ -172,6 +189,7 @@ class HilRun:
         self.built = None
         self.monitor: Monitor | None = None
         self.live = None
+        self.keep_workdir = False
         self._old_handlers: dict = {}
         self.summary: dict = {"scenario": self.sc.resolved(), "transport": self.sc.transport,
                               "time_scale": self.sc.time_scale,
@@ -192,14 +210,38 @@ class HilRun:
         except _RunError as exc:
             log.error("%s", exc)
             self.summary.update(result="error", success=False, error=str(exc))
+            return exc.code, self.summary
+        try:
+            result, loop_time = self.run_loop()
+        except Exception as exc:  # noqa: BLE001 - the simulator's files and truth still count
+            log.error("the loop failed: %s: %s", type(exc).__name__, exc)
+            if self.monitor is not None:
+                self.monitor.stop()
+            self.stop_simulator()
+            self.summary.update(result="error", success=False,
+                                error=f"the loop failed: {type(exc).__name__}: {exc}")
+            self.keep_workdir = True
+            self.summary["work_dir_kept"] = str(self.workdir)
+            save_in_workdir(self.workdir, self.summary)
             return 1, self.summary
-        result, loop_time = self.run_loop()
         sim_code, router_code = self.stop_simulator()
         success = self.summarise(result, loop_time, sim_code, router_code)
-        if self.record_dir is not None:
-            save_run_record(self.record_dir, self.workdir, self.sc, self.summary,
-                            self.rendered)
+        self.save_record()
         return (0 if success else 1), self.summary
+
+    def save_record(self) -> None:
+        """The run record (`save_run_record`); what could not be saved stays in the work
+        directory, which is then kept (``record_errors``, ``work_dir_kept``)."""
+        if self.record_dir is None:
+            return
+        errors = save_run_record(self.record_dir, self.workdir, self.sc, self.summary,
+                                 self.rendered)
+        if errors:
+            self.keep_workdir = True
+            self.summary.update(record_errors=errors, work_dir_kept=str(self.workdir))
+            for line in errors:
+                log.error("run record incomplete: %s", line)
+            save_in_workdir(self.workdir, self.summary)
 
     def start_simulator(self) -> dict:
         """MAVProxy (when routed), the true-pose receiver (rendered camera) and the
@@ -225,8 +267,8 @@ class HilRun:
             truth_port=truth_port), self.workdir)
         try:
             return self.sim.wait_ready(READY_TIMEOUT)
-        except RuntimeError as exc:
-            raise _RunError(str(exc)) from None
+        except SimulatorStartError as exc:
+            raise _RunError(str(exc), 2 if exc.bad_config else 1) from None
 
     def check_route(self) -> None:
         """Through MAVProxy: wait until a heartbeat of the vehicle came through it, on the
@@ -271,6 +313,10 @@ class HilRun:
                                     image_encoder=encode_jpeg if tap else None)
         except Exception as exc:  # noqa: BLE001 - e.g. the bearing port was taken meanwhile
             raise _RunError(f"cannot start the controller: {type(exc).__name__}: {exc}") from None
+        if self.record_dir is not None:
+            problem = keep_files(self.workdir, self.record_dir)
+            if problem:
+                log.warning("%s", problem)
         if plan.live is not None:
             try:
                 self.live = start_live(self.built.record, plan.live, name="tt1d hil")
@@ -358,7 +404,10 @@ class HilRun:
             self.router.kill()
         if self.receiver is not None:
             self.receiver.close()
-        shutil.rmtree(self.workdir, ignore_errors=True)
+        if self.keep_workdir:
+            log.warning("simulator logs kept in %s", self.workdir)
+        else:
+            shutil.rmtree(self.workdir, ignore_errors=True)
 
 
 def run_hil(args, progress_stream=None) -> tuple[int, dict]:

@@ -87,7 +87,9 @@ def simulator_args(sc, cfg, workdir: Path, *, bearing_port: int, mavlink_port: i
     (MAVProxy's master port when routed) or else straight to the controller's
     ``mavlink_port``. ``camera: rendered``: no bearing frames, the true pose goes to
     ``truth_port`` instead (`hil_sim.truth_udp`). Status events come twice per wall
-    second; the lifetime is bounded by the harness's wall limit plus slack."""
+    second; the lifetime is bounded by the harness's wall limit plus slack, and by
+    the simulator's orphan timeout once this process is gone (``--harness-dir``:
+    ``workdir``, whose files it then hands over, `hil_sim.handoff`)."""
     clock = ScaledClock(sc.time_scale)          # the simulator's: wall s <-> simulated s
     lifetime = clock.sim_seconds(sc.max_wall_time + LIFETIME_SLACK) + sc.settle_time
     rendered = sc.camera == "rendered"
@@ -100,10 +102,13 @@ def simulator_args(sc, cfg, workdir: Path, *, bearing_port: int, mavlink_port: i
         truth_port=truth_port if rendered else None,
         target_view=workdir / "target_view.json")
     can = cfg.transport.can.model_dump(mode="json") if sc.transport == "can" else {}
-    return simulator_command(sc, workdir, robot=cfg.robot.model_dump(mode="json"), can=can,
+    key = cfg.transport.bearing_udp.auth_key_file  # the simulator tags its bearing frames
+    keyed = [] if rendered or key is None else ["--bearing-key-file", str(Path(key).resolve())]
+    args = simulator_command(sc, workdir, robot=cfg.robot.model_dump(mode="json"), can=can,
                              endpoints=endpoints,
                              status_rate=1.0 / clock.sim_seconds(STATUS_PERIOD_WALL),
                              duration=lifetime, record=record)
+    return [args[0], "--harness-dir", str(workdir), *args[1:]] + keyed
 
 
 def kernel_can_unavailable(channel: str) -> str | None:
