@@ -22,11 +22,12 @@ from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
 from firmware_py.core.angles import wrap
 from firmware_py.core.control import ControllerConfig, ControlResult, HomingController
 from firmware_py.core.estimator import OnlineEstimator
+from firmware_py.core.schema import STRICT
 from firmware_py.core.tensor import (
     EstimationConfig,
     TensorError,
@@ -60,7 +61,7 @@ class SimulationConfig(BaseModel):
                   and the final |x|, |z| and |phi| are within these.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     rate_hz: float = Field(default=100.0, gt=0.0, le=10_000.0)
     duration_s: float = Field(default=200.0, gt=0.0, le=100_000.0)
@@ -151,7 +152,8 @@ class Trace:
 
 @dataclass
 class SimulationResult:
-    """Summary of one run (poses m, m, rad; times s)."""
+    """Summary of one run (poses m, m, rad; times s). fault: the controller's
+    `ControlResult.fault` that ended the run ("" when none; then done is False)."""
 
     initial: tuple[float, float, float]
     final: tuple[float, float, float]
@@ -170,6 +172,7 @@ class SimulationResult:
     phi1_mode: str
     seed: int
     rate_hz: float
+    fault: str = ""
     trace: Trace | None = field(default=None, repr=False)
 
     @property
@@ -194,7 +197,7 @@ class SimulationResult:
             "chattering_w": self.chattering_w, "invalid_cycles": self.invalid_cycles,
             "estimate_failures": self.estimate_failures, "tensor": self.tensor,
             "strategy": self.strategy, "phi1": self.phi1_mode, "seed": self.seed,
-            "rate_hz": self.rate_hz,
+            "rate_hz": self.rate_hz, "fault": self.fault or None,
         }
 
 
@@ -212,6 +215,15 @@ def _diag_value(value) -> float:
         return float(value)
     except (TypeError, ValueError):
         return math.nan
+
+
+def landmark_world(seed, config: WorldConfig, initial_pose) -> LandmarkWorld:
+    """The landmark world of `run` (bearings mode) for the run's seed (an int) or its
+    world stream (the first of the seed's three `SeedSequence` children) and start pose."""
+    if not isinstance(seed, np.random.SeedSequence):
+        seed = np.random.SeedSequence(int(seed)).spawn(3)[0]
+    return LandmarkWorld.random(np.random.default_rng(seed), config,
+                                path=[tuple(initial_pose[:2]), (0.0, 0.0)])
 
 
 def make_controller(controller_config, initial_pose):
@@ -251,8 +263,7 @@ def run(initial_pose, controller_config=None, config: SimulationConfig | None = 
     estimator = OnlineEstimator(estimation, est_rng)
     bearings = cfg.tensor == "bearings"
     if bearings:
-        world = LandmarkWorld.random(np.random.default_rng(world_ss), cfg.world,
-                                     path=[c1[:2], (0.0, 0.0)])
+        world = landmark_world(world_ss, cfg.world, c1)
         sensor = BearingSensor(world, cfg.sensor, np.random.default_rng(sensor_ss))
         target_view = sensor.measure((0.0, 0.0, 0.0), 0.0, outliers=cfg.reference_outliers)
         initial_view = sensor.measure(c1, 0.0, outliers=cfg.reference_outliers)
@@ -268,6 +279,7 @@ def run(initial_pose, controller_config=None, config: SimulationConfig | None = 
     switch_time = None
     invalid = failures = 0
     done = False
+    fault = ""
     k = 0
     nan_t = np.full((2, 2, 2), np.nan)
     for k in range(n_max):
@@ -322,11 +334,14 @@ def run(initial_pose, controller_config=None, config: SimulationConfig | None = 
         if out.done:
             done = True
             break
+        fault = out.fault
+        if fault:                # the controller gave up: the run ends where it stands
+            break
         phase_time[str(out.phase)] = phase_time.get(str(out.phase), 0.0) + dt
         body.step(v, w, dt)
 
     n = k + 1
-    duration = n * dt if not done else k * dt
+    duration = n * dt if not (done or fault) else k * dt
     final = body.pose
     ok = (done and abs(final[0]) <= cfg.success_position_m
           and abs(final[1]) <= cfg.success_position_m
@@ -339,7 +354,7 @@ def run(initial_pose, controller_config=None, config: SimulationConfig | None = 
         switch_time=switch_time, phase_durations=phase_time, chattering=cv + cw,
         chattering_v=cv, chattering_w=cw, invalid_cycles=invalid, estimate_failures=failures,
         tensor=cfg.tensor, strategy=strategy, phi1_mode=phi1_mode, seed=int(seed),
-        rate_hz=cfg.rate_hz, trace=trace)
+        rate_hz=cfg.rate_hz, fault=fault, trace=trace)
 
 
 def _is_bounded(out: StepOutput, diag: dict) -> bool:

@@ -246,10 +246,9 @@ def test_an_exception_in_a_run_is_a_failed_run(monkeypatch):
 def test_a_run_stuck_in_the_bootstrap_says_why():
     row = _run({**SHORT, "duration_s": 3.0, "controller": {"bootstrap_max_duration": 1.0}})
     assert not row["done"] and row["final_phase"] == "bootstrap"
-    assert re.fullmatch(r"bootstrap: not done after 3\.\d s \(last output invalid: "
-                        r"bootstrap_timeout; invalid cycles \d+, estimate failures 0\)",
-                        row["failure"]), row["failure"]
-    assert row["invalid_cycles"] >= 15
+    assert re.fullmatch(r"bootstrap: no trustworthy estimate after 1\.0 s / 0\.\d\d m "
+                        r"travelled \(bounds 1 s, 0\.\d+ m\)", row["failure"]), row["failure"]
+    assert row["duration_s"] == pytest.approx(1.0, abs=0.2)
 
 
 def test_a_run_done_outside_the_tolerances_says_by_how_much():

@@ -116,6 +116,8 @@ def test_grid_leaves_out_the_target_and_random_is_seeded():
     ({**BASE, "transport": "hil", "tensor": "metric"}, ["transport: hil estimates the tensor"]),
     ({**BASE, "transport": "hil", "phi1": "known"}, ["transport: hil: the controller cannot"]),
     ({**BASE, "hil": {"time_scale": 1000}}, ["hil.time_scale: input should be less than"]),
+    ({**BASE, "transport": "hil", "hil": {"camera": "rendered", "time_scale": 3}},
+     ["hil: camera: rendered runs at time_scale <= 2"]),
     ({**BASE, "timeout_s": float("nan")}, ["timeout_s: input should be"]),
     ({**BASE, "name": "a b"}, ["name: string should match pattern"]),
 ])
@@ -183,3 +185,16 @@ def test_bundled_campaigns_are_valid():
     assert (s.scale, s.noise_deg, s.outlier_ratio, s.landmarks, s.rate_hz) == (
         "paper", [0.2], [0.2], [100], 20.0)
     assert s.poses.random.radius_m == (3.0, 25.0)
+
+
+def test_hil_camera_reaches_the_scenario():
+    from firmware_py.app.campaign.hil_run import scenario_data
+    from hil_sim.scenario import validate_scenario
+
+    for hil, camera in (({"camera": "rendered", "time_scale": 2}, "rendered"), ({}, "bearings")):
+        s = spec(transport="hil", hil=hil)
+        sc = validate_scenario(scenario_data(s.settings(), expand(s)[0].as_dict()))
+        assert sc.camera == camera
+    s = load_spec("rendered-hil")
+    assert (s.transport, s.hil.camera, s.hil.link, len(expand(s))) == ("hil", "rendered", "can", 10)
+    assert (s.success.position_m, s.success.heading_deg, s.hil.time_scale) == (0.02, 0.3, 2.0)

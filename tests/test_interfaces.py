@@ -1,6 +1,6 @@
 """The interfaces the loop is given declare their optional members with a default: a
 bearing source without a state reports None, a driver without an operator channel
-ignores `notify`, estimators reset, controller outputs carry `bootstrap_timed_out`."""
+ignores `notify`, estimators reset, controller outputs carry `fault`."""
 
 from __future__ import annotations
 
@@ -127,19 +127,20 @@ def test_a_loop_with_the_metric_estimator_starts_a_run():
     assert rig.until(Phase.ALIGN).phase is Phase.ALIGN and rig.supervisor.fault is None
 
 
-def test_control_output_is_not_timed_out_by_default():
-    assert ControlOutput(0.1, 0.0, "position", False, True).bootstrap_timed_out is False
+def test_control_output_has_no_fault_by_default():
+    assert ControlOutput(0.1, 0.0, "position", False, True).fault == ""
 
 
-def test_only_the_bootstrap_timeout_sets_bootstrap_timed_out():
+def test_only_the_bootstrap_bound_sets_a_bootstrap_fault():
     ctl = HomingController(ControllerConfig(bootstrap_max_duration=1.0))
     est = TensorEstimate.from_metric(metric_tensor((1.0, -5.0, 0.2), (1.0, -5.0, 0.2)))
     untrusted = TensorEstimate(tensor=est.tensor, inliers=np.ones(3, bool),
                                residuals_rad=np.zeros(3), trustworthy=False, degeneracy=1.0,
                                theta1=np.zeros(3), theta2=np.zeros(3), theta3=np.zeros(3))
     early = ctl.step(0.5, untrusted)
-    assert early.phase == "bootstrap" and early.valid and not early.bootstrap_timed_out
-    assert not ctl.step(0.6, None).bootstrap_timed_out          # invalid, but no timeout
+    assert early.phase == "bootstrap" and early.valid and not early.fault
+    assert not ctl.step(0.6, None).fault          # invalid, but within the bounds
     late = ctl.step(1.5, untrusted)
-    assert not late.valid and late.bootstrap_timed_out and (late.v, late.w) == (0.0, 0.0)
-    assert math.isfinite(late.diagnostics["bootstrap_elapsed"])
+    assert not late.valid and late.fault.startswith("bootstrap: ")
+    assert (late.v, late.w) == (0.0, 0.0)
+    assert math.isfinite(late.diagnostics["phase_elapsed"])

@@ -167,7 +167,7 @@ def test_bootstrap_timeout_from_the_controller_is_a_fault():
             out = super().step(t, est)
             if t > 0.5:
                 out.valid = False
-                out.bootstrap_timed_out = True
+                out.fault = "bootstrap: no trustworthy estimate after 0.6 s"
             return out
 
     rig = Rig(TimingOut([(0.0, "bootstrap")]))

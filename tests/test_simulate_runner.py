@@ -23,6 +23,7 @@ class Out:
     valid: bool
     diagnostics: dict = field(default_factory=dict)
     law: str = "none"
+    fault: str = ""
 
 
 class Scripted:

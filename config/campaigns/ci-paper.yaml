@@ -1,5 +1,7 @@
-# CI-sized campaign at the paper's scale (about 15 s on two cores): the paper's four
-# initial poses, one seed, 0.2 deg, 20 % wrong matches, 100 landmarks, 20 Hz.
+# CI-sized campaign at the paper's scale (tests/test_campaign_ci.py): 40 start poses drawn
+# uniformly by area 3-25 m from the target, any heading, one seed each; section V's scene
+# (100 landmarks 10-30 m), 0.2 deg, 20 % wrong matches, 20 Hz, aligned, phi1 estimated.
+# Success: the paper preset's, done within 10 cm and 1 deg. About 1 min on one core.
 #   tt1d campaign ci-paper --out runs/ci-paper --workers 2
 name: ci-paper
 scale: paper
@@ -7,11 +9,7 @@ strategy: aligned
 tensor: bearings
 phi1: estimated
 poses:
-  list:                   # x m, z m, phi deg
-    - [-8.0, -12.0, -33.69]
-    - [-4.0, -14.0, -24.0]
-    - [0.0, -10.0, 0.0]
-    - [2.0, -19.0, -5.0]
+  random: {count: 40, radius_m: [3, 25], seed: 14}
 noise_deg: [0.2]
 outlier_ratio: [0.2]
 landmarks: [100]

@@ -28,9 +28,10 @@ from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
 from firmware_py.core import tensor_pose
+from firmware_py.core.schema import STRICT
 from firmware_py.core.tensor import TensorError, TensorEstimate, normalize, tensor_rate
 
 __all__ = ["ControlResult", "Controller", "ControllerConfig", "ControlOutput",
@@ -46,7 +47,7 @@ class ControllerConfig(BaseModel):
     (section V): tau = 100 s, Th = 0.04, k1 = 0.5, k2 = 2, ksm1 = 0.02, ksm2 = 0.01,
     k_w = 0.4, M = 0.1, N = 0.05. Units: s, m, m/s, rad/s, deg where named."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     strategy: Literal["aligned", "paper"] = "aligned"
     tau: float = Field(100.0, gt=0.0)
@@ -81,8 +82,10 @@ class ControllerConfig(BaseModel):
     """phi1: given to the controller (`known`), fixed to 0 (Table I, 2nd half), or from the
     tensor (tensor_pose) once the baseline determines it. A phi1 given to the
     constructor always means `known`."""
-    bootstrap_speed: float = Field(0.1, ge=0.0, le=1.0)
-    """Forward speed of the bootstrap arc, m/s."""
+    bootstrap_speed: float = Field(0.2, ge=0.0, le=1.0)
+    """Forward speed of the bootstrap arc, m/s. At 20 m from landmarks 10-30 m away the
+    baseline test needs 5-8 m of baseline at 0.2 deg noise: 0.2 m/s reaches it within
+    bootstrap_max_duration."""
     bootstrap_turn_rate: float = Field(0.05, ge=-1.0, le=1.0)
     """Turn rate of the bootstrap arc (avoids a baseline collinear with the target), rad/s."""
     bootstrap_turn_duration: float = Field(10.0, ge=0.0)
@@ -90,7 +93,10 @@ class ControllerConfig(BaseModel):
     curl back and stop the baseline from growing (0.5 deg noise at 10-30 m needs ~3 m), s."""
     bootstrap_min_duration: float = Field(0.0, ge=0.0)
     bootstrap_max_duration: float = Field(40.0, gt=0.0)
-    """After this long without a usable estimate the bootstrap stops (zero, valid=False), s."""
+    """After this long without a trustworthy estimate the bootstrap faults (`fault`), s."""
+    bootstrap_max_distance: float | None = Field(None, gt=0.0)
+    """The bootstrap faults once its commanded path is longer, m (None: 1.25 x
+    bootstrap_speed x bootstrap_max_duration, 10 m with the defaults)."""
     bootstrap_min_conditioning: float = Field(0.02, ge=0.0)
     """phi1 estimation waits for tensor_pose.conditioning >= this (0 at the start)."""
     align_gain: float = Field(1.0, gt=0.0)
@@ -102,6 +108,26 @@ class ControllerConfig(BaseModel):
     position)."""
     align_timeout: float = Field(60.0, gt=0.0)
     """Align gives up (proceeds to position) after this long, s."""
+    align_max_duration: float | None = Field(None, gt=0.0)
+    """Align faults after this long (no usable estimate to end it), s (None: 2 x
+    align_timeout)."""
+    position_overtime: float | None = Field(None, ge=0.0)
+    """aligned: after tau the position step goes on with the reference at 0 until the
+    bounded law is active and |s1| <= position_settle, for at most this long, then
+    orientation starts anyway, s (None: tau). The paper strategy ends the step at tau."""
+    position_settle: float | None = Field(None, gt=0.0)
+    """|s1| (the target depth as a fraction of the initial distance) that ends the
+    position step after tau (None: the boundary layer, 0.001 when that is 0)."""
+    position_max_duration: float | None = Field(None, gt=0.0)
+    """The position step faults after this long (it ends by tau + position_overtime when
+    its estimates are usable), s (None: 2.5 x tau)."""
+    position_max_distance: float | None = Field(None, gt=0.0)
+    """The position step faults once its commanded path is longer, m (None: 5 x
+    metric_normaliser, the controller's scale: 50 m with the paper's gains, 7.5 m with the
+    room's; the approach is about as long as the start distance)."""
+    turn_max_distance: float | None = Field(None, gt=0.0)
+    """Align and orientation turn in place: they fault once their commanded path is
+    longer, m (None: 0.1 x metric_normaliser)."""
     heading_rate_max: float = Field(0.4, gt=0.0)
     """Saturation of the align and heading laws, rad/s."""
     heading_switch_deg: float = Field(75.0, gt=0.0, lt=90.0)
@@ -110,8 +136,26 @@ class ControllerConfig(BaseModel):
     """Orientation ends when |heading| < this, deg."""
     orientation_timeout: float = Field(120.0, gt=0.0)
     """Orientation ends (done) after this long whatever the heading, s."""
+    orientation_max_duration: float | None = Field(None, gt=0.0)
+    """Orientation faults after this long (no usable estimate to end it), s (None: 1.5 x
+    orientation_timeout)."""
     max_linear_velocity: float = Field(1.0, gt=0.0)
     max_angular_velocity: float = Field(1.5, gt=0.0)
+
+    def phase_bounds(self) -> dict[str, tuple[float, float]]:
+        """Each active phase's (longest duration s, longest commanded path m), the None
+        fields resolved as their docstrings say. Beyond either the controller faults."""
+        scale = self.metric_normaliser
+        turn = self.turn_max_distance or 0.1 * scale
+        return {
+            "bootstrap": (self.bootstrap_max_duration, self.bootstrap_max_distance
+                          or 1.25 * self.bootstrap_speed * self.bootstrap_max_duration),
+            "align": (self.align_max_duration or 2.0 * self.align_timeout, turn),
+            "position": (self.position_max_duration or 2.5 * self.tau,
+                         self.position_max_distance or 5.0 * scale),
+            "orientation": (self.orientation_max_duration or 1.5 * self.orientation_timeout,
+                            turn),
+        }
 
 
 class ControlResult(Protocol):
@@ -123,8 +167,11 @@ class ControlResult(Protocol):
     done:                the run is over (the loop stops the base).
     valid:               False: command zero, the estimate did not allow a command.
     diagnostics:         numbers for the run record (y1, y2, yd1, yd2, s1, s2, det, ...).
-    bootstrap_timed_out: the bootstrap ended without a usable estimate (with valid=False):
-                         the run cannot go on (the loop faults).
+    fault:               "" or why the run cannot go on (with valid=False, latched until
+                         `reset`): a phase outlasted its duration or its commanded path
+                         (`ControllerConfig.phase_bounds`), e.g. "bootstrap: no trustworthy
+                         estimate after 40.0 s / 4.00 m travelled (bounds 40 s, 6 m)". The
+                         loop faults; an offline run ends.
     """
 
     v: float
@@ -133,7 +180,7 @@ class ControlResult(Protocol):
     done: bool
     valid: bool
     diagnostics: dict[str, float]
-    bootstrap_timed_out: bool
+    fault: str
 
 
 class Controller(Protocol):
@@ -158,7 +205,7 @@ class ControlOutput:
     valid: bool
     diagnostics: dict[str, float] = field(default_factory=dict)
     law: str = "none"
-    bootstrap_timed_out: bool = False
+    fault: str = ""
 
 
 def decoupling_matrix(T, phi1: float, normaliser: float, m21_sign: str = "derived"
@@ -201,6 +248,9 @@ class HomingController:
                      (0.0 if c.strategy == "paper" else c.default_boundary_layer))
         self._norm_mode = (c.normalisation if c.normalisation != "auto" else
                            ("paper" if c.strategy == "paper" else "geometric"))
+        self._bounds = c.phase_bounds()
+        self._overtime = c.position_overtime if c.position_overtime is not None else c.tau
+        self._settle = c.position_settle or (self._eps if self._eps > 0.0 else 0.001)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -223,6 +273,11 @@ class HomingController:
         self._beta_prev: float | None = None    # target bearing of the last align cycle, rad
         # (unit tensor (8,), v, w, t) of the last bootstrap cycle
         self._boot_last: tuple | None = None
+        self._fault = ""                         # latched `ControlOutput.fault`
+        self._fault_diag: dict[str, float] = {}
+        self._path = 0.0                         # commanded path of the current phase, m
+        self._path_phase = self.phase            # the phase _path belongs to
+        self._cmd: tuple[float, float] | None = None   # (|v| m/s, t s) of the last output
 
     @property
     def phi1(self) -> float | None:
@@ -379,10 +434,21 @@ class HomingController:
             return self._invalid("time")
         if not math.isfinite(t) or (self._last_t is not None and t < self._last_t):
             return self._invalid("time")
+        out = self._step_at(t, estimate)
+        self._cmd = (abs(out.v), t)
+        return out
+
+    def _step_at(self, t: float, estimate: TensorEstimate | None) -> ControlOutput:
+        """`step` at a valid time t (s)."""
         if self._done:
             self._last_t = t
             return ControlOutput(0.0, 0.0, "done", True, True, {"law": LAW_CODES["done"]},
                                  "done")
+        if self._fault:
+            return self._faulted()
+        self._travel(t)
+        if self._t0 is not None and self._beyond_bounds(t, at_limit=False):
+            return self._faulted()
         if estimate is None or not isinstance(estimate, TensorEstimate):
             return self._invalid("no_estimate")
         try:
@@ -397,26 +463,65 @@ class HomingController:
             self._t0 = t
             self._t_phase = t
         try:
-            if self.phase == "bootstrap":
-                return self._bootstrap(t, estimate)
-            if not estimate.trustworthy:
-                return self._invalid("untrustworthy")
-            if self._t1 is not None:
-                self._from_estimator(estimate)    # the estimator may refine phi1 and t1
-            unit = self._oriented_unit(estimate)
-            if self.config.strategy == "paper" and not self._phi1_latched:
-                self._try_estimate_phi1(estimate, unit)
-            T, nrm = self._normalised(unit)
-            if self._y_ini is None and self.config.strategy == "paper":
-                self._start_position(t, estimate, T)
-            self._prev_unit, self._prev = unit, T
-            if self.phase == "align":
-                return self._align(t, T, nrm)
-            if self.phase == "position":
-                return self._position(t, T, nrm)
-            return self._orientation(t, T, nrm)
+            return self._dispatch(t, estimate)
         except (TensorError, ValueError, ZeroDivisionError, FloatingPointError) as exc:
             return self._invalid("geometry", error=float(len(str(exc)) > 0))
+
+    def _dispatch(self, t: float, estimate: TensorEstimate) -> ControlOutput:
+        """The current phase's law on a well-formed estimate."""
+        if self.phase == "bootstrap":
+            return self._bootstrap(t, estimate)
+        if not estimate.trustworthy:
+            return self._invalid("untrustworthy")
+        if self._t1 is not None:
+            self._from_estimator(estimate)    # the estimator may refine phi1 and t1
+        unit = self._oriented_unit(estimate)
+        if self.config.strategy == "paper" and not self._phi1_latched:
+            self._try_estimate_phi1(estimate, unit)
+        T, nrm = self._normalised(unit)
+        if self._y_ini is None and self.config.strategy == "paper":
+            self._start_position(t, estimate, T)
+        self._prev_unit, self._prev = unit, T
+        if self.phase == "align":
+            return self._align(t, T, nrm)
+        if self.phase == "position":
+            return self._position(t, T, nrm)
+        return self._orientation(t, T, nrm)
+
+    # ------------------------------------------------------------------ bounds
+    def _travel(self, t: float) -> None:
+        """Add the last output's commanded path (|v| x elapsed, m) to the current phase's."""
+        if self._path_phase != self.phase:
+            self._path, self._path_phase = 0.0, self.phase
+        if self._cmd is not None:
+            speed, t_cmd = self._cmd
+            self._path += speed * max(0.0, t - t_cmd)
+
+    def _beyond_bounds(self, t: float, at_limit: bool) -> bool:
+        """Latch the fault when the current phase has outlasted its duration (at_limit:
+        or reached it) or its commanded path (`ControllerConfig.phase_bounds`)."""
+        if self._path_phase != self.phase:
+            self._path, self._path_phase = 0.0, self.phase
+        bound = self._bounds.get(self.phase)
+        if bound is None:
+            return False
+        max_s, max_m = bound
+        elapsed = t - self._t_phase
+        late = elapsed >= max_s if at_limit else elapsed > max_s
+        if not (late or self._path > max_m):
+            return False
+        what = ("no trustworthy estimate" if self.phase == "bootstrap"
+                else "not finished")
+        self._fault = (f"{self.phase}: {what} after {elapsed:.1f} s / {self._path:.2f} m "
+                       f"travelled (bounds {max_s:g} s, {max_m:g} m)")
+        self._fault_diag = {"phase_elapsed": elapsed, "path_m": self._path}
+        return True
+
+    def _faulted(self) -> ControlOutput:
+        """The latched fault: zero, valid=False, `fault` = the reason."""
+        out = self._invalid("fault", **self._fault_diag)
+        out.fault = self._fault
+        return out
 
     # ------------------------------------------------------------------ phases
     def _bootstrap(self, t: float, estimate: TensorEstimate) -> ControlOutput:
@@ -432,10 +537,8 @@ class HomingController:
                 self._prev_unit, self._prev = unit, T
                 self.phase, self._t_phase = "align", t
                 return self._align(t, T, nrm)
-        if elapsed >= c.bootstrap_max_duration:
-            out = self._invalid("bootstrap_timeout", **diag)
-            out.bootstrap_timed_out = True
-            return out
+        if self._beyond_bounds(t, at_limit=True):
+            return self._faulted()
         diag["conditioning"] = tensor_pose.conditioning(estimate.tensor)
         turn = c.bootstrap_turn_rate if elapsed < c.bootstrap_turn_duration else 0.0
         out = self._out(c.bootstrap_speed, turn, "bootstrap", diag)
@@ -475,15 +578,19 @@ class HomingController:
     def _position(self, t: float, T: np.ndarray, nrm: float) -> ControlOutput:
         c = self.config
         tp = t - self._t_phase
-        if tp > c.tau:
+        if tp > c.tau and (c.strategy == "paper" or tp > c.tau + self._overtime):
             self.phase, self._t_phase = "orientation", t
             return self._orientation(t, T, nrm)
         y1, y2 = self._outputs(T)
-        k = 0.5 * (1.0 + math.cos(math.pi * tp / c.tau))
-        kd = -0.5 * math.pi / c.tau * math.sin(math.pi * tp / c.tau)
+        r = min(tp, c.tau)                      # the reference (17) rests at 0 after tau
+        k = 0.5 * (1.0 + math.cos(math.pi * r / c.tau))
+        kd = -0.5 * math.pi / c.tau * math.sin(math.pi * r / c.tau)
         yd1, yd2 = self._y_ini[0] * k, self._y_ini[1] * k
         dyd1, dyd2 = self._y_ini[0] * kd, self._y_ini[1] * kd
         s1, s2 = y1 - yd1, y2 - yd2
+        if tp > c.tau and self._bounded and abs(s1) <= self._settle:
+            self.phase, self._t_phase = "orientation", t
+            return self._orientation(t, T, nrm)
         g = c.metric_normaliser
         if c.strategy == "paper":
             m11, m12, m21, m22 = decoupling_matrix(T, self._phi1 or 0.0, g,

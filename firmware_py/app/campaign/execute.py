@@ -12,6 +12,7 @@ import math
 import time
 from collections.abc import Callable
 
+from firmware_py.app.campaign.floor import final_position_bound
 from firmware_py.app.campaign.outcome import RunError, RunTimeout, failed_row, outcome_failure
 from firmware_py.core.control import ControllerConfig
 from firmware_py.core.tensor import EstimationConfig
@@ -84,7 +85,7 @@ def run_offline(settings: dict, p: dict, clock: Callable[[], float]) -> dict:
     d = r.to_dict()
     x, z, phi_deg = d["final"]["x"], d["final"]["z"], d["final"]["phi_deg"]
     tol_m, tol_deg = sim.success_position_m, sim.success_heading_deg
-    failure = None if r.success else outcome_failure(
+    failure = None if r.success else r.fault or outcome_failure(
         r.done, watched.phase, r.duration_s, (x, z, phi_deg),
         position_ok=max(abs(x), abs(z)) <= tol_m, heading_ok=abs(phi_deg) <= tol_deg,
         tol_m=tol_m, tol_deg=tol_deg,
@@ -93,7 +94,8 @@ def run_offline(settings: dict, p: dict, clock: Callable[[], float]) -> dict:
             "heading_error_deg": r.heading_error_deg, "duration_s": r.duration_s,
             "failure": failure, "final_phase": watched.phase, "final_x": x, "final_z": z,
             "final_phi_deg": phi_deg, "switch_time_s": r.switch_time,
-            "invalid_cycles": r.invalid_cycles, "estimate_failures": r.estimate_failures}
+            "invalid_cycles": r.invalid_cycles, "estimate_failures": r.estimate_failures,
+            "crb_position_m": final_position_bound(sim, pose, p["seed"])}
 
 
 def run_hil(settings: dict, p: dict, clock: Callable[[], float]) -> dict:

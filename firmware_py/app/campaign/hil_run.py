@@ -36,6 +36,7 @@ def scenario_data(settings: dict, p: dict) -> dict:
     sim = settings["simulation"]
     return {
         "name": "campaign", "transport": settings["hil"]["link"],
+        "camera": settings["hil"]["camera"],
         "initial": [p["x0"], p["z0"], p["phi0_deg"]], "seed": p["seed"],
         "world": {**sim["world"], "landmarks": p["landmarks"]},
         "sensor": {**sim["sensor"], "noise_deg": p["noise_deg"],

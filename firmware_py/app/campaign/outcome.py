@@ -11,7 +11,7 @@ RESULT_COLUMNS: dict[str, str] = {
     "heading_error_deg": "float", "duration_s": "float", "wall_s": "float",
     "failure": "str", "final_phase": "str", "final_x": "float", "final_z": "float",
     "final_phi_deg": "float", "switch_time_s": "float", "invalid_cycles": "int",
-    "estimate_failures": "int", "transport": "str",
+    "estimate_failures": "int", "transport": "str", "crb_position_m": "float",
 }
 
 
@@ -56,4 +56,4 @@ def failed_row(p: dict, key: str, transport: str, failure: str, wall_s: float = 
             "duration_s": math.nan, "wall_s": wall_s, "failure": failure,
             "final_phase": phase, "final_x": math.nan, "final_z": math.nan,
             "final_phi_deg": math.nan, "switch_time_s": None, "invalid_cycles": None,
-            "estimate_failures": None, "transport": transport}
+            "estimate_failures": None, "transport": transport, "crb_position_m": math.nan}

@@ -23,7 +23,6 @@ from typing import Annotated, Literal
 from pydantic import (
     AfterValidator,
     BaseModel,
-    ConfigDict,
     Field,
     ValidationInfo,
     field_validator,
@@ -33,7 +32,7 @@ from pydantic import (
 from firmware_py.app.campaign.poses import MAX_RUNS, Poses, unique
 from firmware_py.core.clock import TimeScale
 from firmware_py.core.control import ControllerConfig
-from firmware_py.core.schema import ConfigError, read_yaml, validate
+from firmware_py.core.schema import STRICT, ConfigError, read_yaml, validate
 from firmware_py.core.tensor import EstimationConfig
 from firmware_py.data import bundled_names, bundled_yaml, data_file
 from hil_sim.config import (
@@ -44,6 +43,7 @@ from hil_sim.config import (
     WorldConfig,
     check_start_pose,
 )
+from hil_sim.scenario import RENDERED_MAX_TIME_SCALE
 
 #: The bundled campaign files (package data, ``firmware_py.data``).
 CAMPAIGN_DIR = data_file("campaigns")
@@ -103,7 +103,7 @@ class Success(BaseModel):
     """A run succeeds when the controller reports done and |x|, |z| <= position_m (m) and
     |phi| <= heading_deg (deg), as in `tt1d simulate`."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     position_m: float = Field(gt=0.0, le=100.0)
     heading_deg: float = Field(gt=0.0, le=180.0)
@@ -114,12 +114,23 @@ class HilSettings(BaseModel):
 
     link:        ``can`` (ODrive CANSimple node on socketcand) or ``mavlink`` (Rover).
     time_scale:  simulated seconds per wall second (both processes).
+    camera:      ``bearings`` (the simulator's bearing sensor) or ``rendered`` (images of
+                 the scenario's scene at the true pose, `tt1d hil --camera rendered`;
+                 time_scale <= 2; the sensor axes then do not reach the controller).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     link: Literal["can", "mavlink"] = "can"
     time_scale: TimeScale = 3.0
+    camera: Literal["bearings", "rendered"] = "bearings"
+
+    @model_validator(mode="after")
+    def _rendered_time_scale(self) -> "HilSettings":
+        if self.camera == "rendered" and self.time_scale > RENDERED_MAX_TIME_SCALE:
+            raise ValueError(f"camera: rendered runs at time_scale <= "
+                             f"{RENDERED_MAX_TIME_SCALE:g}, got {self.time_scale:g}")
+        return self
 
 
 class CampaignSpec(BaseModel):
@@ -139,7 +150,7 @@ class CampaignSpec(BaseModel):
     transport:   ``offline`` (`hil_sim.offline`, deterministic) or ``hil`` (`hil`).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = STRICT
 
     name: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.\-]+$")
     scale: Literal["paper", "room"]

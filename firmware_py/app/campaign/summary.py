@@ -1,8 +1,10 @@
 """The campaign's summary (``summary.json``) and its text: counts, then per group of
 (noise, wrong matches, landmarks, dropout) the success rate and the final-error
-distribution (position m: median, p90, p99, max; heading deg: median, p90, max), then the
-failed runs. Errors of runs without a final pose (exceptions, timeouts) are left out of
-the distributions but counted as failures."""
+distribution (position m: median, p90, p99, max; heading deg: median, p90, max), the
+estimation floor (``crb_position_m``: the Cramér-Rao bound of the final position,
+`campaign.floor`; ``position_over_bound``: final position error / that bound, median and
+p90 over the runs with both), then the failed runs. Errors of runs without a final pose
+(exceptions, timeouts) are left out of the distributions but counted as failures."""
 
 from __future__ import annotations
 
@@ -34,7 +36,19 @@ def group_stats(rows: list[dict]) -> dict:
                                    {"median": 0.5, "p90": 0.9, "p99": 0.99, "max": 1.0}),
         "heading_error_deg": _stats([r["heading_error_deg"] for r in rows],
                                     {"median": 0.5, "p90": 0.9, "max": 1.0}),
+        "crb_position_m": _stats([r.get("crb_position_m") for r in rows], {"median": 0.5}),
+        "position_over_bound": _stats([_over_bound(r) for r in rows],
+                                      {"median": 0.5, "p90": 0.9}),
     }
+
+
+def _over_bound(row: dict) -> float | None:
+    """Final position error / its Cramér-Rao bound (None without either)."""
+    err, bound = row.get("position_error_m"), row.get("crb_position_m")
+    if err is None or bound is None or not (math.isfinite(err) and math.isfinite(bound)
+                                            and bound > 0.0):
+        return None
+    return err / bound
 
 
 def summarise(spec: CampaignSpec, runs_total: int, rows: list[dict], *, executed: int,
@@ -82,10 +96,15 @@ def group_label(g: dict) -> str:
 def group_line(g: dict) -> str:
     """One line per group: success rate and error distribution."""
     p, h = g["position_error_m"], g["heading_error_deg"]
-    return (f"{group_label(g)}: {g['succeeded']}/{g['runs']} succeeded "
+    text = (f"{group_label(g)}: {g['succeeded']}/{g['runs']} succeeded "
             f"({100 * g['success_rate']:.1f} %); position error median {_length(p['median'])}, "
             f"p90 {_length(p['p90'])}, p99 {_length(p['p99'])}, max {_length(p['max'])}; "
             f"heading error median {_angle(h['median'])}, max {_angle(h['max'])}")
+    ratio, bound = g.get("position_over_bound") or {}, g.get("crb_position_m") or {}
+    if ratio.get("median") is not None:
+        text += (f"; achieved/bound median {ratio['median']:.2f}, p90 {ratio['p90']:.2f} "
+                 f"(bound median {_length(bound['median'])})")
+    return text
 
 
 def head_line(s: dict) -> str:

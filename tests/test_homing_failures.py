@@ -1,0 +1,183 @@
+"""The failure classes of the campaigns (issue 14), each pinned to the start pose and seed
+that showed it, run exactly as the campaign runs it (`execute.run_offline` with the bundled
+spec's settings: bit for bit the campaign's run). Before the fixes:
+
+* paper-catchment, (20.731, -9.439, -34.42 deg) seed 0: the baseline test never passed,
+  the bootstrap stopped after 40 s and the run sat out its 250 s 22 m away;
+* (21.623, 5.363, -28.34 deg) and (14.085, 14.029, -147.81 deg) seed 0: the same stall,
+  then a late trustworthy estimate of the robot standing still (200 s / 127 s in) and a
+  run that ran out of time in the position and the orientation step;
+* room-catchment, (-0.468, 2.889, 168.44 deg) seed 0: done 23 cm short (the position step
+  ended at tau before the robot caught up with its reference).
+
+About 10 s in all.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from firmware_py.app.campaign.execute import run_offline
+from firmware_py.app.campaign.spec import load_spec
+from firmware_py.core.control import ControllerConfig, HomingController
+from firmware_py.core.tensor import TensorEstimate, metric_tensor
+from hil_sim.offline import SimulationConfig, run
+
+STALL = (20.731, -9.439, -34.42)
+POSITION_TIMEOUT = (21.623, 5.363, -28.34)
+ORIENTATION_TIMEOUT = (14.085, 14.029, -147.81)
+ROOM_SHORT = (-0.468, 2.889, 168.44)
+#: the bootstrap speed of the campaigns that showed the stall, m/s
+OLD_BOOTSTRAP_SPEED = 0.1
+
+
+def campaign_run(name, pose, seed=0, **controller):
+    """The run of campaign ``name`` from pose (x m, z m, phi deg), controller keys over
+    the spec's; returns its result row."""
+    spec = load_spec(name)
+    settings = spec.settings()
+    settings["controller"] = {**settings["controller"], **controller}
+    p = {"x0": pose[0], "z0": pose[1], "phi0_deg": pose[2], "noise_deg": spec.noise_deg[0],
+         "outlier_ratio": spec.outlier_ratio[0], "landmarks": spec.landmarks[0],
+         "dropout_ratio": 0.0, "seed": seed}
+    return run_offline(settings, p, time.monotonic)
+
+
+@pytest.mark.parametrize("pose", [STALL, POSITION_TIMEOUT, ORIENTATION_TIMEOUT])
+def test_a_bootstrap_that_never_trusts_its_estimate_faults_within_its_bounds(pose):
+    """With the campaign's old bootstrap (0.1 m/s for at most 40 s) the baseline test never
+    passes: the run ends in the bootstrap fault at 40 s with its reason, and never further
+    from the target than it started plus the bootstrap's distance bound."""
+    row = campaign_run("paper-catchment", pose, bootstrap_speed=OLD_BOOTSTRAP_SPEED)
+    max_s, max_m = ControllerConfig(bootstrap_speed=OLD_BOOTSTRAP_SPEED).phase_bounds()[
+        "bootstrap"]
+    assert not row["success"] and not row["done"] and row["final_phase"] == "bootstrap"
+    assert row["failure"].startswith("bootstrap: no trustworthy estimate after 40.0 s / "
+                                     "4.00 m travelled (bounds 40 s, 5 m)"), row["failure"]
+    assert row["duration_s"] <= max_s + 0.05
+    start = math.hypot(pose[0], pose[1])
+    assert math.hypot(row["final_x"], row["final_z"]) <= start + max_m
+
+
+@pytest.mark.parametrize("pose", [STALL, POSITION_TIMEOUT, ORIENTATION_TIMEOUT])
+def test_the_stalled_starts_home_with_the_faster_bootstrap(pose):
+    """The same starts with today's bootstrap (0.2 m/s: twice the baseline in the same
+    40 s) home within the campaign's success criteria (and within 2 cm, 0.3 deg)."""
+    row = campaign_run("paper-catchment", pose)
+    assert row["success"] and row["failure"] is None, row["failure"]
+    assert row["position_error_m"] <= 0.02 and row["heading_error_deg"] <= 0.3
+    assert row["duration_s"] < 200.0
+
+
+def test_room_starts_beyond_2_5_m_home_instead_of_ending_short():
+    """The position step goes on after tau until the bounded law has brought the target
+    depth within the boundary layer; ending it at tau (position_overtime 0, the paper's
+    step 1) leaves the robot 20 cm short, with the exact tensor as with bearings."""
+    row = campaign_run("room-catchment", ROOM_SHORT)
+    assert row["success"] and row["position_error_m"] <= 0.015, row["failure"]
+    assert row["heading_error_deg"] <= 0.3
+    short = campaign_run("room-catchment", ROOM_SHORT, position_overtime=0.0)
+    assert short["failure"].startswith("done: position error") and \
+        short["position_error_m"] > 0.15
+    spec = load_spec("room-catchment")
+    cfg = spec.controller.model_copy(update={"phi1_mode": "known"})
+    exact = SimulationConfig(tensor="metric", rate_hz=10.0, duration_s=80.0)
+    c1 = (ROOM_SHORT[0], ROOM_SHORT[1], math.radians(ROOM_SHORT[2]))
+    ended_at_tau = run(c1, cfg.model_copy(update={"position_overtime": 0.0}), exact,
+                       record=False)
+    assert ended_at_tau.done and ended_at_tau.position_error_m > 0.15
+    homed = run(c1, cfg, exact, record=False)
+    assert homed.done and homed.position_error_m < 0.005
+
+
+# ------------------------------------------------------------------ the other phases' bounds
+C1 = (3.0, -8.0, 0.3)
+
+
+def _metric(pose, trustworthy=True):
+    est = TensorEstimate.from_metric(metric_tensor(C1, pose))
+    if trustworthy:
+        return est
+    return TensorEstimate(tensor=est.tensor, inliers=np.ones(8, bool),
+                          residuals_rad=np.zeros(8), trustworthy=False, degeneracy=1.0,
+                          theta1=np.zeros(8), theta2=np.zeros(8), theta3=np.zeros(8))
+
+
+def _drive(ctl, until, dt=0.05, t_end=400.0, trustworthy=lambda out: True):
+    """Close the loop on the metric tensor (unicycle, Euler) until ``until(out)``; returns
+    (t, last output, commanded path m)."""
+    pose, t, path, out = C1, 0.0, 0.0, None
+    while t < t_end:
+        out = ctl.step(t, _metric(pose, trustworthy(out)))
+        if until(out):
+            return t, out, path
+        x, z, phi = pose
+        pose = (x - out.v * dt * math.sin(phi), z + out.v * dt * math.cos(phi),
+                phi + out.w * dt)
+        path += abs(out.v) * dt
+        t += dt
+    raise AssertionError(f"not reached by t={t_end} s: {out}")
+
+
+def test_a_position_step_without_usable_estimates_faults_after_its_duration_bound():
+    """Estimates untrustworthy from the middle of the position step on: the step cannot
+    reach tau (its law is never stepped) and faults at position_max_duration."""
+    cfg = ControllerConfig(phi1_mode="known", tau=20.0)
+    ctl = HomingController(cfg, phi1=C1[2])
+    seen = []
+
+    def trust(out):
+        seen.append(out is not None and out.phase == "position")
+        return sum(seen) < 20             # 1 s of position, then no trust
+
+    t, out, _ = _drive(ctl, lambda o: bool(o.fault), trustworthy=trust)
+    max_s, max_m = cfg.phase_bounds()["position"]
+    assert max_s == 2.5 * cfg.tau and max_m == 5.0 * cfg.metric_normaliser
+    assert out.phase == "position" and not out.valid and (out.v, out.w) == (0.0, 0.0)
+    assert out.fault.startswith("position: not finished after 50.0") and \
+        "(bounds 50 s, 50 m)" in out.fault, out.fault
+    assert ctl.step(t + 1.0, _metric(C1)).fault == out.fault      # latched until reset
+    ctl.reset()
+    assert not ctl.step(0.0, _metric(C1)).fault
+
+
+def test_a_position_step_faults_once_its_commanded_path_passes_the_bound():
+    cfg = ControllerConfig(phi1_mode="known", position_max_distance=2.0)
+    ctl = HomingController(cfg, phi1=C1[2])
+    t, out, path = _drive(ctl, lambda o: bool(o.fault))
+    assert out.phase == "position" and "(bounds 250 s, 2 m)" in out.fault, out.fault
+    travelled = out.diagnostics["path_m"]
+    assert 2.0 < travelled <= 2.0 + cfg.max_linear_velocity * 0.05 + 1e-9
+    assert travelled == pytest.approx(path)     # the commanded path is the path driven
+
+
+def test_an_orientation_step_without_usable_estimates_faults():
+    cfg = ControllerConfig(phi1_mode="known", tau=10.0, orientation_timeout=20.0)
+    ctl = HomingController(cfg, phi1=C1[2])
+    seen = []
+
+    def trust(out):
+        seen.append(out is not None and out.phase == "orientation")
+        return sum(seen) < 5              # a few orientation cycles, then no trust
+
+    t, out, _ = _drive(ctl, lambda o: bool(o.fault), trustworthy=trust)
+    assert out.phase == "orientation" and out.fault.startswith(
+        "orientation: not finished after 30.0"), out.fault
+    assert "(bounds 30 s, 1 m)" in out.fault
+
+
+def test_the_bounds_are_derived_from_the_configuration():
+    paper = ControllerConfig().phase_bounds()
+    assert paper == {"bootstrap": (40.0, 10.0), "align": (120.0, 1.0),
+                     "position": (250.0, 50.0), "orientation": (180.0, 1.0)}
+    room = load_spec("room-catchment").controller.phase_bounds()
+    assert room["bootstrap"] == (25.0, pytest.approx(1.5625))
+    assert room["position"] == (30.0, pytest.approx(7.5))
+    given = ControllerConfig(bootstrap_max_distance=3.0, position_max_duration=9.0,
+                             turn_max_distance=0.2).phase_bounds()
+    assert given["bootstrap"] == (40.0, 3.0) and given["position"][0] == 9.0
+    assert given["align"][1] == given["orientation"][1] == 0.2
