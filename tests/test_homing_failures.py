@@ -8,7 +8,9 @@ spec's settings: bit for bit the campaign's run). Before the fixes:
   then a late trustworthy estimate of the robot standing still (200 s / 127 s in) and a
   run that ran out of time in the position and the orientation step;
 * room-catchment, (-0.468, 2.889, 168.44 deg) seed 0: done 23 cm short (the position step
-  ended at tau before the robot caught up with its reference).
+  ended at tau before the robot caught up with its reference);
+* ci-paper, (-3.015, -10.059, 161.29 deg) seed 0: done 5.97 cm off (a poorly conditioned
+  keyframe refinement moved phi1 2 deg).
 
 About 10 s in all.
 """
@@ -31,6 +33,8 @@ STALL = (20.731, -9.439, -34.42)
 POSITION_TIMEOUT = (21.623, 5.363, -28.34)
 ORIENTATION_TIMEOUT = (14.085, 14.029, -147.81)
 ROOM_SHORT = (-0.468, 2.889, 168.44)
+#: ci-paper run 37: a near-radial bootstrap, keyframes on one line, phi1 refined 2 deg off
+RADIAL_TAIL = (-3.015, -10.059, 161.29)
 #: the bootstrap speed of the campaigns that showed the stall, m/s
 OLD_BOOTSTRAP_SPEED = 0.1
 
@@ -92,6 +96,16 @@ def test_room_starts_beyond_2_5_m_home_instead_of_ending_short():
     assert ended_at_tau.done and ended_at_tau.position_error_m > 0.15
     homed = run(c1, cfg, exact, record=False)
     assert homed.done and homed.position_error_m < 0.005
+
+
+def test_a_poorly_conditioned_keyframe_refinement_is_pulled_back_to_the_latched_phi1():
+    """ci-paper run 37: the latched phi1 was 0.1 deg off, the first keyframe refinement
+    (keyframes 0.7 % of |t1| off the C2-C3 line) moved it to +1.8 deg and the run ended
+    5.97 cm off. Weighting the refinement against the latch by their spreads homes it
+    within 2 cm and 0.3 deg (docs/estimation.md, "Refinement pulled to the latch")."""
+    row = campaign_run("ci-paper", RADIAL_TAIL)
+    assert row["success"], row["failure"]
+    assert row["position_error_m"] <= 0.02 and row["heading_error_deg"] <= 0.3, row
 
 
 # ------------------------------------------------------------------ the other phases' bounds

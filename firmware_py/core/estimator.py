@@ -44,6 +44,7 @@ from firmware_py.core.angles import wrap, wrap_array
 from firmware_py.core.resection import (
     Keyframe,
     ResectionWorkspace,
+    initial_view_covariance,
     refine_initial_view,
     resect_frame,
 )
@@ -173,6 +174,7 @@ class OnlineEstimator:
         """Back to the baseline stage (a new run, a new initial view)."""
         self._window: list[tuple[float, TensorEstimate]] = []   # (parallax, estimate)
         self.pose1: tuple[float, float, float] | None = None  # initial view, |t1| = 1
+        self._latched: tuple[float, float] = (0.0, math.inf)  # phi1 and its sigma, rad
         self.keyframes: list[tuple[tuple[float, float], Keyframe]] = []  # (position, frame)
         self.refinements = 0
 
@@ -215,6 +217,7 @@ class OnlineEstimator:
             beta1s.append(math.atan2(g.t1[0], g.t1[1]))
         phi1 = _circular_median(phi1s)
         beta1 = _circular_median(beta1s)
+        self._latched = (phi1, float(np.std(wrap_array(np.asarray(phi1s) - phi1))))
         self.pose1 = tensor_pose.pose_from_target((math.sin(beta1), math.cos(beta1)), phi1)
         return True
 
@@ -244,15 +247,34 @@ class OnlineEstimator:
         self.keyframes.append((pos, Keyframe(th[0][idx], th[1][idx], th[2][idx])))
         del self.keyframes[:-c.keyframes]
         if len(self.keyframes) >= 2:
+            frames = [k[1] for k in self.keyframes]
             try:
-                self.pose1, _ = refine_initial_view(
-                    self.pose1, [k[1] for k in self.keyframes],
-                    min_parallax_deg=c.triangulation_min_parallax_deg)
+                pose1, _ = refine_initial_view(
+                    self.pose1, frames, min_parallax_deg=c.triangulation_min_parallax_deg)
             except TensorError:
                 return False                      # keep the geometry we have
+            self.pose1 = self._with_latched_phi1(pose1, initial_view_covariance(
+                pose1, frames, c.triangulation_min_parallax_deg))
             self.refinements += 1
             return True
         return False
+
+    def _with_latched_phi1(self, pose1, cov):
+        """The refined pose1 pulled towards the latched phi1: the Gaussian update of the
+        refinement's (direction of C1, phi1), covariance ``cov`` (rad^2), by the latched
+        phi1 as a measurement with the baseline window's spread as its sigma. A latch
+        without a spread leaves the refinement as is; a refinement without a covariance
+        (singular) is not taken: the geometry we have stays."""
+        phi_l, sig_l = self._latched
+        if not math.isfinite(sig_l):
+            return pose1
+        if not np.all(np.isfinite(cov)):
+            return self.pose1
+        d = wrap(phi_l - pose1[2])
+        g = cov[:, 1] / (cov[1, 1] + sig_l * sig_l)
+        r = math.hypot(pose1[0], pose1[1])
+        a = math.atan2(pose1[1], pose1[0]) + g[0] * d
+        return (r * math.cos(a), r * math.sin(a), pose1[2] + g[1] * d)
 
     # ---------------------------------------------------------------- resection
     def _resect(self, theta1, theta2, theta3) -> TensorEstimate:

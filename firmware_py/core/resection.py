@@ -41,7 +41,7 @@ from firmware_py.core.resection_kernels import ResectionWorkspace
 from firmware_py.core.tensor import TensorError, stream_key, target_in_camera
 
 __all__ = ["ResectionResult", "ResectionWorkspace", "triangulate", "resect", "resect_frame",
-           "camera_from_pose", "refine_initial_view", "Keyframe"]
+           "camera_from_pose", "refine_initial_view", "initial_view_covariance", "Keyframe"]
 
 #: Hypotheses (3-point samples, each with both signs) of one resection.
 HYPOTHESES = 64
@@ -210,10 +210,15 @@ def _keyframe_scratch(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
     return np.empty((m, 2)), np.empty(m, dtype=np.bool_), np.empty((8, m)), np.empty(4)
 
 
+#: `keyframe_errors`' value (rad) for a ray it could not use (set by the kernel).
+UNUSABLE_RAY_ERROR = 0.1
+
+
 def keyframe_errors(pose1, frames, min_parallax_deg: float = 2.0) -> np.ndarray:
     """Angular errors (rad) of every keyframe's bearings after a least-squares resection
-    against the points triangulated with pose1 (no RANSAC: the frames hold inliers); 0.1
-    for rays without parallax and keyframes with fewer than 5 usable points."""
+    against the points triangulated with pose1 (no RANSAC: the frames hold inliers);
+    `UNUSABLE_RAY_ERROR` for rays without parallax and keyframes with fewer than 5 usable
+    points."""
     if not frames:
         return np.zeros(0)
     th, start = _stacked(frames)
@@ -225,6 +230,28 @@ def keyframe_errors(pose1, frames, min_parallax_deg: float = 2.0) -> np.ndarray:
                              math.radians(min_parallax_deg), points, valid, vec[0], vec[1],
                              vec[2], q, e)
     return e
+
+
+def initial_view_covariance(pose1, frames, min_parallax_deg: float = 2.0) -> np.ndarray:
+    """Covariance (rad^2) of (direction of C1, phi1) in the refinement's least squares at
+    pose1: s^2 (J'J)^-1, J the numerical Jacobian of the keyframes' errors, s^2 their
+    residual variance; rays without parallax left out. inf entries when singular."""
+    x1, z1, phi1 = (float(p) for p in pose1)
+    r, a = math.hypot(x1, z1), math.atan2(z1, x1)
+    h = 1e-6
+    e = keyframe_errors(pose1, frames, min_parallax_deg)
+    ea = keyframe_errors((r * math.cos(a + h), r * math.sin(a + h), phi1), frames,
+                         min_parallax_deg)
+    ep = keyframe_errors((x1, z1, phi1 + h), frames, min_parallax_deg)
+    used = e != UNUSABLE_RAY_ERROR
+    n = int(used.sum())
+    J = np.stack([(ea - e)[used] / h, (ep - e)[used] / h], axis=1)
+    H = J.T @ J
+    det = float(H[0, 0] * H[1, 1] - H[0, 1] ** 2)
+    if n < 3 or not (math.isfinite(det) and det > 0.0):
+        return np.full((2, 2), math.inf)
+    s2 = float(e[used] @ e[used]) / (n - 2)
+    return s2 / det * np.array([[H[1, 1], -H[0, 1]], [-H[0, 1], H[0, 0]]])
 
 
 @_tensor_errors("refinement")
