@@ -58,7 +58,7 @@ from firmware_py.vision.target_view import save_target_view
 from hil_sim.cli_args import key_file, loopback_address, parse_pose, positive
 from hil_sim.config import PlantConfig, SensorConfig, WorldConfig
 from hil_sim.events import emit, truth_fields
-from hil_sim.handoff import Orphan
+from hil_sim.handoff import Orphan, run_simulator
 from hil_sim.handoff import add_arguments as add_harness_arguments
 from hil_sim.odrive_axis import AxisConfig, OdriveAxis, firmware_model
 from hil_sim.plant import Unicycle
@@ -386,12 +386,7 @@ def _fail(error: str, event: str = "fault") -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    orphan = Orphan.from_args(args)
-    try:
-        return _main(args, orphan)
-    finally:
-        orphan.finish()
+    return run_simulator(build_parser(), _main, argv)
 
 
 def _main(args: argparse.Namespace, orphan: Orphan) -> int:

@@ -142,3 +142,14 @@ class Orphan:
             log(f"orphan: kept {d}: " + "; ".join(errors))
             return
         shutil.rmtree(d, ignore_errors=True)
+
+
+def run_simulator(parser: argparse.ArgumentParser, body, argv: list[str] | None) -> int:
+    """A simulator's ``main``: parse ``argv``, run ``body(args, orphan)`` and, whatever
+    happens, `Orphan.finish` (hand the harness directory over when the harness is gone)."""
+    args = parser.parse_args(argv)
+    orphan = Orphan.from_args(args)
+    try:
+        return body(args, orphan)
+    finally:
+        orphan.finish()

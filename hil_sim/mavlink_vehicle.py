@@ -61,7 +61,7 @@ from firmware_py.vision.target_view import save_target_view
 from hil_sim.cli_args import geodetic, key_file, loopback_address, non_negative, positive
 from hil_sim.config import PAPER_SCENE, HomeConfig, SensorConfig
 from hil_sim.events import emit
-from hil_sim.handoff import Orphan
+from hil_sim.handoff import Orphan, run_simulator
 from hil_sim.handoff import add_arguments as add_harness_arguments
 from hil_sim.mavlink_streams import MessageSchedule, global_position
 from hil_sim.rover_model import MavlinkVehicleConfig, RoverModel
@@ -602,12 +602,7 @@ def main(argv=None) -> int:
     exits after --duration s, on SIGTERM/SIGINT or --orphan-timeout s after its stdout was
     lost (`hil_sim.handoff`). Time runs --time-scale times faster than the wall (every
     duration and rate is simulated); at scale 1 it is the system monotonic clock."""
-    args = build_parser().parse_args(argv)
-    orphan = Orphan.from_args(args)
-    try:
-        return _main(args, orphan)
-    finally:
-        orphan.finish()
+    return run_simulator(build_parser(), _main, argv)
 
 
 def _main(args: argparse.Namespace, orphan: Orphan) -> int:

@@ -14,6 +14,7 @@ import socket
 import sys
 
 import pytest
+from mavlink_peer import Peer
 from pydantic import ValidationError
 
 from drivers.config import MavlinkTransportConfig
@@ -235,42 +236,6 @@ def test_a_flood_before_the_first_heartbeat_keeps_the_fan_out_bounded(rig, flood
 
 
 # ------------------------------------------------------------------ scripted vehicles
-class Peer:
-    """A scripted vehicle on its own source port."""
-
-    def __init__(self, port, sysid=1, compid=1):
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.setblocking(False)
-        self.dest = ("127.0.0.1", port)
-        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        self.rx = mavlink.MAVLink(None)
-
-    @property
-    def address(self) -> tuple[str, int]:
-        return self.sock.getsockname()
-
-    def heartbeat(self, mode=0, armed=False):
-        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
-            mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
-        self.sock.sendto(self.mav.heartbeat_encode(
-            mavlink.MAV_TYPE_GROUND_ROVER, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, base, mode,
-            mavlink.MAV_STATE_STANDBY).pack(self.mav), self.dest)
-
-    def received(self, mtype=None):
-        out = []
-        while True:
-            try:
-                data = self.sock.recv(65535)
-            except BlockingIOError:
-                break
-            out += [m for m in self.rx.parse_buffer(data) or [] if m.get_type() != "BAD_DATA"]
-        return [m for m in out if mtype is None or m.get_type() == mtype]
-
-    def close(self):
-        self.sock.close()
-
-
 @pytest.fixture
 def peers():
     made = []
