@@ -182,6 +182,7 @@ class Injector(threading.Thread):
         self.sent: Counter = Counter()
         self.errors: Counter = Counter()
         self._halt = threading.Event()
+        self._k = 0   # bursts sent so far: which kind is next
 
     def stop(self) -> None:
         self._halt.set()
@@ -201,7 +202,6 @@ class Injector(threading.Thread):
         return ["can_garbage", cfg.port, cfg.channel, cfg.left_node_id, cfg.right_node_id]
 
     def run(self) -> None:
-        self._k = 0
         while not self._halt.wait(self.period):
             request = self._request()
             self._k += 1

@@ -61,6 +61,7 @@ from drivers.datagram_guard import (
     SenderGuard,
     format_address,
 )
+from drivers.udp_drops import DropCountingReceiver
 from firmware_py.core.frames import BadFrameError, BearingFrame
 
 log = logging.getLogger("tt1d.bearing_udp")
@@ -72,7 +73,6 @@ FLAG_TAG = 0x01
 TAG_SIZE = hashlib.sha256().digest_size   # 32
 MAX_FEATURES = (65507 - HEADER.size - TAG_SIZE) // 16  # fits one UDP datagram, tag included
 #: Linux socket option asking for the receive queue's drop count with each datagram.
-SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
 
 
 def _tag(key: bytes, data: bytes) -> bytes:
@@ -186,11 +186,7 @@ class BearingUdpSource(BearingSource):
             raise
         self._sock.setblocking(False)
         self.port = self._sock.getsockname()[1]
-        try:
-            self._sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
-            self._ancillary = socket.CMSG_SPACE(4)
-        except (OSError, AttributeError):  # not Linux: no drop count
-            self._ancillary = 0
+        self._rx = DropCountingReceiver(self._sock)
         self._status = "waiting"
         self._reason = f"no bearing frame taken yet on {self.config.host}:{self.port}"
 
@@ -203,13 +199,9 @@ class BearingUdpSource(BearingSource):
         return self._reason
 
     def _recv(self) -> tuple[bytes, Address]:
-        if not self._ancillary:
-            return self._sock.recvfrom(65536)
-        data, ancdata, _, address = self._sock.recvmsg(65536, self._ancillary)
-        for level, kind, value in ancdata:
-            if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(value) >= 4:
-                drops = struct.unpack_from("=I", value)[0]
-                self.counters["socket_drops"] = max(self.counters["socket_drops"], drops)
+        data, address = self._rx.recvfrom(65536)
+        if self._rx.drops:
+            self.counters["socket_drops"] = self._rx.drops
         return data, address
 
     def poll(self) -> BearingFrame | None:

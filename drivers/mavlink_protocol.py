@@ -20,13 +20,11 @@ from __future__ import annotations
 
 import math
 import os
-import socket
-import struct
-import sys
 import time
 from collections import OrderedDict
 from collections.abc import Callable
 
+from drivers.udp_drops import DropCountingReceiver
 from firmware_py.core.angles import wrap
 
 os.environ.setdefault("MAVLINK20", "1")   # before pymavlink is imported
@@ -192,7 +190,6 @@ def ned_to_pose(north: float, east: float, yaw: float) -> tuple[float, float, fl
 UNPINNED_PEERS, UNPINNED_PEER_TTL = 4, 5.0
 #: Linux socket option: the kernel's count of datagrams dropped on a full receive buffer,
 #: delivered with each datagram (not exported by the socket module).
-_SO_RXQ_OVFL = 40
 _UDP_MAX_PACKET_LEN = 65535
 
 
@@ -231,15 +228,8 @@ class UdpPeers:
         self._recent: OrderedDict[tuple[str, int], float] = OrderedDict()
         self.foreign_address = 0
         self.repins = 0
-        self.kernel_drops = 0
         self.last_foreign: tuple[str, int] | None = None
-        self._cmsg = 0
-        if sys.platform.startswith("linux"):
-            try:
-                self._sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
-                self._cmsg = socket.CMSG_SPACE(4)
-            except OSError:
-                self._cmsg = 0
+        self._rx = DropCountingReceiver(self._sock)
         self._publish()
 
     @property
@@ -251,17 +241,14 @@ class UdpPeers:
     def fixed(self) -> bool:
         return self._fixed
 
+    @property
+    def kernel_drops(self) -> int:
+        return self._rx.drops
+
     def recv(self) -> tuple[bytes, tuple[str, int] | None]:
         """The next datagram and its sender, (b"", None) when none is pending."""
         try:
-            if self._cmsg:
-                data, ancillary, _flags, addr = self._sock.recvmsg(_UDP_MAX_PACKET_LEN,
-                                                                   self._cmsg)
-                for level, kind, payload in ancillary:
-                    if level == socket.SOL_SOCKET and kind == _SO_RXQ_OVFL:
-                        self.kernel_drops = struct.unpack("I", payload[:4])[0]
-            else:
-                data, addr = self._sock.recvfrom(_UDP_MAX_PACKET_LEN)
+            data, addr = self._rx.recvfrom(_UDP_MAX_PACKET_LEN)
         except (BlockingIOError, InterruptedError, ConnectionRefusedError):
             return b"", None
         return data, addr

@@ -255,7 +255,7 @@ def test_many_foreign_ports_stay_bounded_and_are_summarised():
 def test_kernel_receive_queue_drops_are_counted(peers):
     src = make_source(max_packets_per_poll=10_000)
     try:
-        if not src._ancillary:
+        if not src._rx._ancillary:
             pytest.skip("no SO_RXQ_OVFL on this platform")
         src._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
         tx = peers(src.port)
