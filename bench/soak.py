@@ -183,6 +183,7 @@ class Injector(threading.Thread):
         self.errors: Counter = Counter()
         self._halt = threading.Event()
         self._k = 0   # bursts sent so far: which kind is next
+        self.target_gone = 0   # bursts refused because the simulator had ended
 
     def stop(self) -> None:
         self._halt.set()
@@ -212,7 +213,11 @@ class Injector(threading.Thread):
             reply = json.loads(self.worker.stdout.readline() or '{"error": "burst process gone"}')
             self.sent.update(reply.get("sent", {}))
             if "error" in reply:
-                self.errors[reply["error"]] += 1
+                sim = self.hil.sim
+                if sim is not None and not sim.alive():
+                    self.target_gone += 1     # the run's simulator has ended (or was killed)
+                else:
+                    self.errors[reply["error"]] += 1
 
 
 def check_record(run_dir: Path | None, cycles: int | None) -> str | None:
@@ -268,6 +273,7 @@ class Soak:
     inject_errors: Counter = field(default_factory=Counter)
     counters: Counter = field(default_factory=Counter)
     simulated: float = 0.0
+    bursts_after_end: int = 0   # link bursts refused because the run's simulator had ended
 
     def __post_init__(self):
         self.rng = random.Random(self.seed)
@@ -329,6 +335,7 @@ class Soak:
                 injector.stop()
                 self.injected.update(injector.sent)
                 self.inject_errors.update(injector.errors)
+                self.bursts_after_end += injector.target_gone
             if run is not None:
                 run.close()
         row["wall_s"] = time.monotonic() - t0
@@ -366,6 +373,7 @@ class Soak:
             "records_lost": [{"run": r["run"], "why": r["record"]} for r in records_lost],
             "exceptions": [{"run": r["run"], "why": r["exception"]} for r in exceptions],
             "injected": dict(self.injected), "inject_errors": dict(self.inject_errors),
+            "bursts_after_simulator_end": self.bursts_after_end,
             "counters": dict(self.counters),
             "rss_mib": {"after_warmup": base / 2**20,
                         "final": rss[-1] / 2**20 if rss else None,
