@@ -54,8 +54,9 @@ from firmware_py.core.clock import MAX_TIME_SCALE, ScaledClock, TimeScale
 from firmware_py.core.kinematics import body_velocity
 from firmware_py.core.robot import RobotConfig
 from firmware_py.core.schema import STRICT, ConfigError, read_yaml
+from firmware_py.core.views import REFERENCE_FRAMES, average_frames
 from firmware_py.vision.target_view import save_target_view
-from hil_sim.cli_args import key_file, loopback_address, parse_pose, positive
+from hil_sim.cli_args import count, key_file, loopback_address, parse_pose, positive
 from hil_sim.config import PlantConfig, SensorConfig, WorldConfig
 from hil_sim.events import emit, truth_fields
 from hil_sim.handoff import Orphan, run_simulator
@@ -319,6 +320,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--target-view", type=Path,
                    help="write the target view (measured at the origin, heading 0; no "
                         "outliers) as a firmware_py.app.config target view JSON file")
+    p.add_argument("--teach-frames", type=count, default=REFERENCE_FRAMES, metavar="N",
+                   help="frames of the still camera averaged into the --target-view "
+                        "(firmware_py.core.views.average_frames; default 10)")
     add_harness_arguments(p)
     return p
 
@@ -443,7 +447,8 @@ def _serve(args: argparse.Namespace, cfg: NodeFileConfig, can_cfg: CanTransportC
     world = LandmarkWorld.random(world_rng, cfg.world, path=[(x0, z0), (0.0, 0.0)])
     sensor = BearingSensor(world, cfg.sensor, rng=sensor_rng)
     if args.target_view is not None:
-        save_target_view(args.target_view, sensor.measure((0.0, 0.0, 0.0), outliers=False))
+        burst = sensor.measure_still((0.0, 0.0, 0.0), args.teach_frames, outliers=False)
+        save_target_view(args.target_view, average_frames(burst))
     sender = None
     if ncfg.bearing_port is not None and ncfg.bearing_rate > 0:
         sender = BearingUdpSender(ncfg.bearing_host, ncfg.bearing_port, key=args.bearing_key)

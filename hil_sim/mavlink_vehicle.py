@@ -57,8 +57,16 @@ from drivers.mavlink_protocol import (
 )
 from drivers.mavlink_tlog import TlogWriter
 from firmware_py.core.clock import MAX_TIME_SCALE, ScaledClock, check_time_scale
+from firmware_py.core.views import REFERENCE_FRAMES, average_frames
 from firmware_py.vision.target_view import save_target_view
-from hil_sim.cli_args import geodetic, key_file, loopback_address, non_negative, positive
+from hil_sim.cli_args import (
+    count,
+    geodetic,
+    key_file,
+    loopback_address,
+    non_negative,
+    positive,
+)
 from hil_sim.config import PAPER_SCENE, HomeConfig, SensorConfig
 from hil_sim.events import emit
 from hil_sim.handoff import Orphan, run_simulator
@@ -399,19 +407,24 @@ class MavlinkVehicle:
 
 # --------------------------------------------------------------------- process
 def simulated_scene(seed: int, noise_deg: float = 0.0, *, world_config=None,
-                    sensor_config=None, path=None):
+                    sensor_config=None, path=None, teach_frames: int = REFERENCE_FRAMES):
     """(sensor, target view) of the HIL scene: a `LandmarkWorld` drawn from `seed` (at the
     paper's scale unless `world_config` is given; landmarks kept `clearance` away from
     `path`, vertices (x, z) m) and a `BearingSensor` (Gaussian noise `noise_deg`, or
-    `sensor_config` with outliers/dropouts); the target view is the noise-free frame at
-    the origin, heading 0. The controller side of the bench calls this with the same
-    seed to get the taught target view (`tt1d hil` reads ``--target-view`` instead)."""
-    world_ss, noise_ss = np.random.SeedSequence(int(seed)).spawn(2)
+    `sensor_config` with outliers/dropouts); the target view is the average
+    (`views.average_frames`) of `teach_frames` frames of the still camera at the origin,
+    heading 0, with the sensor's noise and dropouts but no wrong matches (noise-free when
+    the sensor is; drawn from a stream of its own, so the run's frames do not depend on
+    `teach_frames`). The controller side of the bench calls this with the same seed to
+    get the taught target view (`tt1d hil` reads ``--target-view`` instead)."""
+    world_ss, noise_ss, teach_ss = np.random.SeedSequence(int(seed)).spawn(3)
     world = LandmarkWorld.random(np.random.default_rng(world_ss), world_config or PAPER_SCENE,
                                  path=path)
-    target = BearingSensor(world).measure((0.0, 0.0, 0.0), stamp=0.0)
-    sensor = BearingSensor(world, sensor_config or SensorConfig(noise_deg=noise_deg),
-                           rng=np.random.default_rng(noise_ss))
+    config = sensor_config or SensorConfig(noise_deg=noise_deg)
+    teach = BearingSensor(world, config, rng=np.random.default_rng(teach_ss))
+    target = average_frames(teach.measure_still((0.0, 0.0, 0.0), teach_frames, 0.0,
+                                                outliers=False))
+    sensor = BearingSensor(world, config, rng=np.random.default_rng(noise_ss))
     return sensor, target
 
 
@@ -498,8 +511,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--truth-rate", type=positive, default=100.0,
                     help="Hz (simulated) of the --truth-udp stream")
     ap.add_argument("--target-view", default=None, metavar="FILE",
-                    help="write the target view of the scene (noise-free, at the origin, "
-                         "heading 0) as a tt1d target view JSON file (the teach step)")
+                    help="write the target view of the scene (at the origin, heading 0, "
+                         "no wrong matches) as a tt1d target view JSON file (the teach "
+                         "step)")
+    ap.add_argument("--teach-frames", type=count, default=REFERENCE_FRAMES, metavar="N",
+                    help="frames of the still camera averaged into the --target-view "
+                         "(firmware_py.core.views.average_frames; default 10)")
     add_harness_arguments(ap)
     return ap
 
@@ -580,9 +597,11 @@ def _scene_outputs(args: argparse.Namespace, setup: VehicleSetup, clock: ScaledC
         if sc is not None:
             sensor, target = simulated_scene(
                 setup.seed, world_config=sc.world, sensor_config=sc.sensor,
-                path=[setup.config.initial_pose[:2], (0.0, 0.0)])
+                path=[setup.config.initial_pose[:2], (0.0, 0.0)],
+                teach_frames=args.teach_frames)
         else:
-            sensor, target = simulated_scene(setup.seed, args.bearing_noise_deg)
+            sensor, target = simulated_scene(setup.seed, args.bearing_noise_deg,
+                                             teach_frames=args.teach_frames)
         if args.target_view:
             save_target_view(args.target_view, target)
     if args.bearings_out:

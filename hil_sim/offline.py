@@ -7,8 +7,10 @@ Two tensor sources:
 * ``metric``:   the ground-truth tensor of eq. (3) from the initial and the current pose,
                 wrapped by `TensorEstimate.from_metric` (the paper's section V);
 * ``bearings``: a seeded landmark world seen by a seeded noisy bearing sensor; the target
-                view is a frame taken at the origin (heading 0) before the run, the
-                initial view the first frame at the initial pose; each cycle's frame is
+                view is taken at the origin (heading 0) before the run, the initial view
+                at the initial pose, each the `views.average_frames` of
+                ``reference_frames`` frames of the still camera
+                (`BearingSensor.measure_still`); each cycle's frame is
                 joined with both (`views.form_triplets`) and estimated by
                 `estimator.OnlineEstimator` (tensor RANSAC, then resection; own seeded rng).
 Everything random comes from one integer seed (numpy SeedSequence spawned into the world,
@@ -35,7 +37,7 @@ from firmware_py.core.tensor import (
     metric_tensor,
     normalize,
 )
-from firmware_py.core.views import form_triplets
+from firmware_py.core.views import REFERENCE_FRAMES, average_frames, form_triplets
 from hil_sim.config import PAPER_SCENE, PlantConfig, SensorConfig, WorldConfig, check_start_pose
 from hil_sim.plant import Unicycle
 from hil_sim.sensor import BearingSensor
@@ -56,7 +58,10 @@ class SimulationConfig(BaseModel):
     sensor:       bearing-sensor imperfections (bearings mode).
     reference_outliers: also put wrong matches in the target and initial views. Off by
                   default, so that `sensor.outlier_ratio` is the fraction of wrong triplets;
-                  on, about 1 - (1 - r)^3 of the triplets are wrong.
+                  on, about 1 - (1 - r)^3 of the triplets are wrong (a wrong match of a
+                  still camera persists over its frames: averaging keeps it).
+    reference_frames: frames of the still camera averaged into the target view and into
+                  the initial view (`views.average_frames`); 1: one frame each (the paper).
     success_position_m, success_heading_deg: a run succeeds when the controller reports done
                   and the final |x|, |z| and |phi| are within these.
     """
@@ -69,6 +74,7 @@ class SimulationConfig(BaseModel):
     world: WorldConfig = PAPER_SCENE
     sensor: SensorConfig = SensorConfig(noise_deg=0.2, outlier_ratio=0.2)
     reference_outliers: bool = False
+    reference_frames: int = Field(default=REFERENCE_FRAMES, ge=1, le=1000)
     success_position_m: float = Field(default=0.10, gt=0.0)
     success_heading_deg: float = Field(default=1.0, gt=0.0)
 
@@ -265,8 +271,10 @@ def run(initial_pose, controller_config=None, config: SimulationConfig | None = 
     if bearings:
         world = landmark_world(world_ss, cfg.world, c1)
         sensor = BearingSensor(world, cfg.sensor, np.random.default_rng(sensor_ss))
-        target_view = sensor.measure((0.0, 0.0, 0.0), 0.0, outliers=cfg.reference_outliers)
-        initial_view = sensor.measure(c1, 0.0, outliers=cfg.reference_outliers)
+        k_ref, wrong = cfg.reference_frames, cfg.reference_outliers
+        target_view = average_frames(sensor.measure_still((0.0, 0.0, 0.0), k_ref, 0.0,
+                                                          outliers=wrong))
+        initial_view = average_frames(sensor.measure_still(c1, k_ref, 0.0, outliers=wrong))
 
     dt = 1.0 / cfg.rate_hz
     n_max = int(math.floor(cfg.duration_s * cfg.rate_hz + 1e-9)) + 1

@@ -9,6 +9,10 @@ Imperfections, each drawn from the seeded `Generator` given at construction:
              its id;
 * dropouts:  each visible feature, with probability `dropout_ratio`, is missing;
 * range:     landmarks farther than `max_range` (m) or nearer than `min_range` are unseen.
+
+A still camera (`measure_still`: a burst of frames from one pose, for the reference views)
+matches the same features wrongly in every frame of the burst: the wrong matches and their
+wrong bearings are drawn once per burst; noise and dropouts are drawn per frame.
 """
 
 from __future__ import annotations
@@ -22,7 +26,8 @@ from hil_sim.world import LandmarkWorld
 
 
 class BearingSensor:
-    """Measures the world from a pose; `measure(pose, stamp)` -> `BearingFrame`."""
+    """Measures the world from a pose: `measure(pose, stamp)` -> `BearingFrame`,
+    `measure_still(pose, frames, stamp)` -> a burst of frames of a still camera."""
 
     def __init__(self, world: LandmarkWorld, config: SensorConfig | None = None,
                  rng: np.random.Generator | None = None):
@@ -53,22 +58,61 @@ class BearingSensor:
         outliers=False skips the wrong matches (noise and dropouts still apply), e.g. for
         reference views that the user checks by hand. Raises ValueError on a bad pose.
         """
-        try:
-            p = np.asarray(pose, dtype=float).reshape(3)
-        except (TypeError, ValueError):
-            raise ValueError(f"pose must be three numbers (x, z, phi), got {pose!r}") from None
-        if not np.all(np.isfinite(p)):
-            raise ValueError(f"pose must be finite, got {pose!r}")
+        p = _pose(pose)
         cfg = self.config
         keep = self.visible(p)
         if cfg.dropout_ratio > 0.0:
             keep &= self.rng.random(keep.size) >= cfg.dropout_ratio
         ids = self.world.ids[keep]
-        theta = bearings_of_points(p, self.world.points[keep])
-        if cfg.noise_deg > 0.0:
-            theta = theta + np.deg2rad(cfg.noise_deg) * self.rng.standard_normal(theta.size)
+        theta = self._noisy(bearings_of_points(p, self.world.points[keep]))
         if outliers and cfg.outlier_ratio > 0.0:
             wrong = self.rng.random(theta.size) < cfg.outlier_ratio
             theta = np.where(wrong, self.rng.uniform(-np.pi, np.pi, theta.size), theta)
         self._seq += 1
         return BearingFrame.create(ids, theta, stamp=float(stamp), seq=self._seq)
+
+    def measure_still(self, pose, frames: int, stamp: float = 0.0, *,
+                      outliers: bool = True) -> list[BearingFrame]:
+        """`frames` frames from one pose (x m, z m, phi rad), all stamped `stamp` (s), as a
+        still camera sees it: each visible landmark is a wrong match (probability
+        `outlier_ratio`, with outliers) in every frame of the burst or in none, with the
+        same wrong bearing (uniform in (-pi, pi]) plus each frame's noise; noise and
+        dropouts are drawn per frame. frames=1 is `measure` (the same draws).
+        Raises ValueError on a bad pose or frames < 1."""
+        if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
+            raise ValueError(f"frames must be an integer >= 1, got {frames!r}")
+        if frames == 1:
+            return [self.measure(pose, stamp, outliers=outliers)]
+        p = _pose(pose)
+        cfg = self.config
+        visible = self.visible(p)
+        theta = bearings_of_points(p, self.world.points)     # the burst's, before noise
+        if outliers and cfg.outlier_ratio > 0.0:
+            wrong = visible & (self.rng.random(visible.size) < cfg.outlier_ratio)
+            theta = np.where(wrong, self.rng.uniform(-np.pi, np.pi, visible.size), theta)
+        out = []
+        for _ in range(int(frames)):
+            keep = visible.copy()
+            if cfg.dropout_ratio > 0.0:
+                keep &= self.rng.random(keep.size) >= cfg.dropout_ratio
+            self._seq += 1
+            out.append(BearingFrame.create(self.world.ids[keep], self._noisy(theta[keep]),
+                                           stamp=float(stamp), seq=self._seq))
+        return out
+
+    def _noisy(self, theta: np.ndarray) -> np.ndarray:
+        """theta (rad) plus this frame's Gaussian noise."""
+        if self.config.noise_deg > 0.0:
+            return theta + np.deg2rad(self.config.noise_deg) * self.rng.standard_normal(theta.size)
+        return theta
+
+
+def _pose(pose) -> np.ndarray:
+    """pose as three finite floats (x m, z m, phi rad); ValueError otherwise."""
+    try:
+        p = np.asarray(pose, dtype=float).reshape(3)
+    except (TypeError, ValueError):
+        raise ValueError(f"pose must be three numbers (x, z, phi), got {pose!r}") from None
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"pose must be finite, got {pose!r}")
+    return p

@@ -22,10 +22,10 @@ ROOM = dict(tau=12.0, metric_normaliser=1.5, bootstrap_speed=0.05, bootstrap_max
 NOISY = SensorConfig(noise_deg=0.2, outlier_ratio=0.2)
 
 
-def room_sim(duration_s=80.0):
+def room_sim(duration_s=80.0, reference_frames=10):
     return SimulationConfig(tensor="bearings", rate_hz=10.0, duration_s=duration_s,
                             world=ROOM_SCENE.model_copy(update={"landmarks": 60}),
-                            sensor=NOISY)
+                            sensor=NOISY, reference_frames=reference_frames)
 
 
 def rad(p):
@@ -50,10 +50,11 @@ def test_paper_scale_homes_within_10_cm():
 
 def test_resection_is_what_makes_the_room_scale_work():
     """The same run on the raw per-frame tensor estimates (resection off) ends far worse:
-    the tensor is not determined by the bearings near the target."""
-    on = run(rad((0.8, -1.1, 25.0)), ControllerConfig(**ROOM), room_sim(), seed=2,
-             record=False)
-    off = run(rad((0.8, -1.1, 25.0)), ControllerConfig(**ROOM), room_sim(), seed=2,
+    the tensor is not determined by the bearings near the target. One frame per reference
+    view, as the paper takes them (with 10 the raw estimates end 2.2 cm off here)."""
+    sim = room_sim(reference_frames=1)
+    on = run(rad((0.8, -1.1, 25.0)), ControllerConfig(**ROOM), sim, seed=2, record=False)
+    off = run(rad((0.8, -1.1, 25.0)), ControllerConfig(**ROOM), sim, seed=2,
               record=False, estimation=EstimationConfig(resection=False))
     assert on.success and on.position_error_m <= 0.03
     # without resection: outside the 3 cm goal (6.5 cm here), many times the error

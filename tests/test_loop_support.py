@@ -119,7 +119,7 @@ class Rig:
     """A loop on a SimClock with fake base, queue source, fake estimator."""
 
     def __init__(self, controller=None, *, rate_hz=10.0, supervisor=None, robot=None,
-                 record=None, estops=(), arm_polls=2, max_frame_age=0.35):
+                 record=None, estops=(), arm_polls=2, max_frame_age=0.35, initial_frames=1):
         self.clock = SimClock(100.0)
         self.base = FakeBase(arm_polls=arm_polls)
         self.source = QueueBearingSource()
@@ -127,7 +127,8 @@ class Rig:
         self.controller = controller or ScriptedController(clock=self.clock)
         if getattr(self.controller, "clock", "x") is None:
             self.controller.clock = self.clock
-        cfg = LoopConfig(rate_hz=rate_hz, max_frame_age=max_frame_age, min_triplets=8)
+        cfg = LoopConfig(rate_hz=rate_hz, max_frame_age=max_frame_age, min_triplets=8,
+                         initial_frames=initial_frames)
         self.supervisor = Supervisor(robot or RobotConfig(), supervisor or SupervisorConfig(),
                                      max_frame_age=max_frame_age)
         self.loop = FirmwareLoop(config=cfg, supervisor=self.supervisor,

@@ -42,6 +42,7 @@ from firmware_py.core.control import HomingController
 from firmware_py.core.estimator import Estimator, MetricEstimator, OnlineEstimator
 from firmware_py.core.frames import BearingFrame
 from firmware_py.core.schema import ConfigError
+from firmware_py.core.views import REFERENCE_FRAMES, average_frames
 from firmware_py.runtime.loop import FirmwareLoop
 from firmware_py.runtime.records import RunRecord
 from firmware_py.runtime.snapshot import ImageTap, LoopProbe
@@ -138,7 +139,8 @@ def _build_sim(cfg: Tt1dConfig, clock: Clock, target: BearingFrame | None) -> Tr
     source = SensorBearingSource(sensor, lambda: plant.pose, clock, rate_hz=t.frame_rate_hz,
                                  latency=t.frame_latency)
     if target is None:
-        target = sensor.measure((0.0, 0.0, 0.0), stamp=0.0, outliers=False)
+        target = average_frames(sensor.measure_still((0.0, 0.0, 0.0), REFERENCE_FRAMES, 0.0,
+                                                     outliers=False))
     estimator = MetricEstimator(c1, lambda: plant.pose) if t.tensor == "metric" else None
     return Transport(driver=base, source=source, target=target,
                      rng=np.random.default_rng(est_ss), estimator=estimator, phi1=c1[2],

@@ -1,19 +1,32 @@
 """Views of the homing task and the triplets they form.
 
-The target view (view 3) is taught once; the initial view (view 1) is the first
-usable frame of a run; the current view (view 2) is the newest frame. A triplet is a
-feature id present in all three, with its three bearings (rad).
+The target view (view 3) is taught once; the initial view (view 1) is taken at the start
+of a run; both are reference views, each the `average_frames` of several frames of a
+still camera (docs/estimation.md, "Reference views from several frames"). The current
+view (view 2) is the newest frame. A triplet is a feature id present in all three, with
+its three bearings (rad).
 """
 
 from __future__ import annotations
 
 import functools
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from firmware_py.core import triplet_kernels
+from firmware_py.core.angles import wrap_array
 from firmware_py.core.frames import BearingFrame
+
+#: Frames of a still camera averaged into a reference view (the taught target view, a
+#: run's initial view) unless configured otherwise.
+REFERENCE_FRAMES = 10
+
+#: `average_frames` keeps a feature's bearings within this many robust standard
+#: deviations (1.4826 x the median absolute deviation) of its circular median
+OUTLIER_SIGMAS = 5.0
 
 
 @dataclass(frozen=True)
@@ -43,6 +56,66 @@ def form_triplets(initial: BearingFrame, current: BearingFrame, target: BearingF
     theta = np.empty((3, m))
     k = triplet_kernels.join(*a, *b, *c, ids, theta)
     return Triplets(ids=ids[:k], theta1=theta[0, :k], theta2=theta[1, :k], theta3=theta[2, :k])
+
+
+def average_frames(frames: Sequence[BearingFrame], min_fraction: float = 0.5) -> BearingFrame:
+    """One reference view from frames of a still camera: per feature id, a robust
+    circular centre of its bearings (rad).
+
+    The centre is the circular median of the id's bearings (the sample with the least sum
+    of angular distances to the others); bearings farther from it than `OUTLIER_SIGMAS`
+    robust standard deviations (1.4826 x their median absolute deviation) are dropped,
+    and the result is the median plus the mean of the remaining deviations (a circular
+    mean about the median). A wrong match present in fewer than half of an id's frames
+    does not move the median and is dropped (unless it lies within the spread of the
+    right ones); one present in most frames is the id's bearing (a persistent wrong
+    match stays wrong: the estimator's RANSAC has to reject it). Ids seen in fewer than
+    ``min_fraction`` of the frames are left out; ids ascend in the result, whose stamp (s)
+    and seq are those of the newest frame (largest stamp). One frame gives itself back.
+
+    Raises ValueError for an empty sequence, an item that is not a `BearingFrame`, a
+    frame that `BearingFrame.create` would refuse, or ``min_fraction`` outside (0, 1].
+    """
+    if isinstance(frames, (BearingFrame, str, bytes)) or not isinstance(frames, Sequence):
+        raise ValueError(f"frames must be a sequence of BearingFrame, got "
+                         f"{type(frames).__name__}")
+    if len(frames) == 0:
+        raise ValueError("cannot average an empty list of frames")
+    try:
+        min_fraction = float(min_fraction)
+    except (TypeError, ValueError):
+        raise ValueError(f"min_fraction must be a number, got {min_fraction!r}") from None
+    if not 0.0 < min_fraction <= 1.0:
+        raise ValueError(f"min_fraction must be in (0, 1], got {min_fraction!r}")
+    checked = []
+    for i, f in enumerate(frames):
+        if not isinstance(f, BearingFrame):
+            raise ValueError(f"frames[{i}] is a {type(f).__name__}, not a BearingFrame")
+        try:   # a frame built directly, not through `create`, may be anything
+            checked.append(BearingFrame.create(f.ids, f.bearings, f.stamp, f.seq))
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"frames[{i}]: {exc}") from None
+    newest = max(range(len(checked)), key=lambda i: (checked[i].stamp, i))
+    ids = np.unique(np.concatenate([f.ids for f in checked]))
+    table = np.full((ids.size, len(checked)), np.nan)       # bearings by (id, frame)
+    for j, f in enumerate(checked):
+        table[np.searchsorted(ids, f.ids), j] = f.bearings
+    seen = np.isfinite(table)
+    need = max(1, math.ceil(min_fraction * len(checked) - 1e-9))
+    rows = seen.sum(axis=1) >= need
+    ids, table, seen = ids[rows], table[rows], seen[rows]
+    # circular median: the sample with the least sum of angular distances to the others
+    dist = np.abs(wrap_array(table[:, :, None] - table[:, None, :]))     # (n, K, K)
+    cost = np.where(seen[:, None, :], dist, 0.0).sum(axis=2)
+    cost[~seen] = np.inf
+    rows = np.arange(ids.size)
+    median = table[rows, np.argmin(cost, axis=1)] if ids.size else np.zeros(0)
+    dev = np.where(seen, wrap_array(table - median[:, None]), np.nan)
+    mad = np.nanmedian(np.abs(dev), axis=1) if ids.size else np.zeros(0)
+    keep = seen & (np.abs(np.nan_to_num(dev)) <= OUTLIER_SIGMAS * 1.4826 * mad[:, None])
+    mean_dev = np.where(keep, np.nan_to_num(dev), 0.0).sum(axis=1) / keep.sum(axis=1)
+    out = checked[newest]
+    return BearingFrame.create(ids, median + mean_dev, out.stamp, out.seq)
 
 
 @functools.cache

@@ -15,9 +15,11 @@ deadline and calls it until the run is finished (done, fault or stop request).
 Per cycle (see docs/runtime.md):
 1. poll the bearing source (newest frame), the base driver (feedback) and the e-stop
    inputs; a stop request (SIGINT/SIGTERM) turns into hold + zero and ends the run;
-2. arming: ``driver.arm(now)`` until the base is ready, then the first frame with at
-   least ``min_triplets`` features shared with the target view becomes the initial
-   view (view 1) and the run enters bootstrap;
+2. arming: ``driver.arm(now)`` until the base is ready; then, the base commanded zero,
+   ``initial_frames`` consecutive fresh frames, each with at least ``min_triplets``
+   features shared with the target view, are averaged (`views.average_frames`) into the
+   initial view (view 1) and the run enters bootstrap (a stale frame, one with too few
+   shared features or a base no longer ready restarts the collection);
 3. on every new frame: triplets (initial, current, target) -> the estimator
    (`firmware_py.core.estimator.OnlineEstimator`: tensor, then resection);
 4. `Supervisor.assess` -> run / hold / fault; when running, the controller steps
@@ -59,7 +61,7 @@ from firmware_py.core.estimator import Estimator
 from firmware_py.core.frames import BadFrameError, BearingFrame
 from firmware_py.core.schema import STRICT
 from firmware_py.core.tensor import TensorEstimate
-from firmware_py.core.views import form_triplets
+from firmware_py.core.views import REFERENCE_FRAMES, average_frames, form_triplets
 from firmware_py.runtime.phases import Phase, PhaseError, PhaseMachine, Transition, controller_phase
 from firmware_py.runtime.records import (
     RunRecord,
@@ -107,6 +109,8 @@ class LoopConfig(BaseModel):
     rate_hz:           cycle rate, Hz.
     max_frame_age:     a bearing frame older than this is stale (hold), s.
     min_triplets:      the initial view needs this many features shared with the target.
+    initial_frames:    consecutive fresh frames of the still robot averaged into the
+                       initial view (`views.average_frames`; 1: the first usable frame).
     spin_s:            busy-wait at the end of each sleep to cut wake-up jitter, s.
     time_scale:        simulated seconds per wall second (sim transport, or a HIL simulator
                        peer with ``transport.hil``; 1 = real time; `check_time_scale`).
@@ -118,6 +122,7 @@ class LoopConfig(BaseModel):
     rate_hz: float = Field(default=30.0, gt=0.0, le=1000.0)
     max_frame_age: float = Field(default=0.5, gt=0.0)
     min_triplets: int = Field(default=8, ge=5)
+    initial_frames: int = Field(default=REFERENCE_FRAMES, ge=1, le=1000)
     spin_s: float = Field(default=0.002, ge=0.0, le=0.01)
     time_scale: TimeScale = 1.0
     realtime_priority: int | None = Field(default=None, ge=1, le=99)
@@ -250,6 +255,9 @@ class FirmwareLoop:
         self._counter_failures: set[str] = set()
         self._invalid_reason: str | None = None
         self.initial: BearingFrame | None = None
+        self._initial_frames: list[BearingFrame] = []   # collected for the initial view
+        self.initial_restarts = 0                # collections of the initial view restarted
+        self._base_ready = False                 # in arming: the base reported ready
         self.frame: BearingFrame | None = None
         self.estimate: TensorEstimate | None = None
         self.feedback: BaseFeedback | None = None
@@ -290,6 +298,7 @@ class FirmwareLoop:
         self.finished = False
         self._stopped_base = False
         self.initial = None
+        self._initial_frames = []
         self.estimate = None
 
     # ------------------------------------------------------------------ events
@@ -466,6 +475,9 @@ class FirmwareLoop:
             elif self.phases.phase is Phase.BOOTSTRAP:
                 cmd = self.supervisor.zero(now, "bootstrap starts next cycle")
                 send = True
+            elif self._base_ready:
+                cmd = self.supervisor.zero(now, "collecting the initial view")
+                send = True
         elif phase in (Phase.DONE, Phase.IDLE):
             cmd = self.supervisor.zero(now, str(phase))
         elif phase is Phase.FAULT:
@@ -528,19 +540,19 @@ class FirmwareLoop:
             self._fault(now, verdict.cause)
             return
         fb = self.feedback
-        if fb is None or not fb.ready:
+        self._base_ready = fb is not None and bool(fb.ready)
+        if not self._base_ready:
+            self._restart_initial(now, "base not ready")
             try:
                 self.driver.arm(now)
             except Exception as exc:  # noqa: BLE001
                 self._fault(now, f"driver arm failed: {type(exc).__name__}: {exc}")
             return
-        age = self._frame_age(now)
-        if self.frame is None or age is None or age > self.config.max_frame_age:
+        collected = self._collect_initial(now)
+        if collected is None:
             return
-        n = len(form_triplets(self.frame, self.frame, self.target))
-        if n < self.config.min_triplets:
-            return
-        self.initial = self.frame
+        view, n = collected
+        self.initial = view
         self.estimate = None
         try:
             self.controller.reset()
@@ -551,8 +563,61 @@ class FirmwareLoop:
         self._mission_t = 0.0
         self._mission_last = None
         self._output_valid = True
-        self.phases.go(Phase.BOOTSTRAP, now, f"base ready; initial view seq {self.frame.seq} "
+        k = self.config.initial_frames
+        frames = f"seq {view.seq}" if k == 1 else f"the average of {k} frames to seq {view.seq}"
+        self.phases.go(Phase.BOOTSTRAP, now, f"base ready; initial view {frames} "
                        f"with {n} features shared with the target")
+
+    def _shared(self, frame: BearingFrame) -> int:
+        """Features of frame shared with the target view (0 for a malformed frame)."""
+        try:
+            checked = BearingFrame.create(frame.ids, frame.bearings, frame.stamp, frame.seq)
+            return len(form_triplets(checked, checked, self.target))
+        except (ValueError, TypeError, AttributeError):
+            return 0
+
+    def _collect_initial(self, now: float) -> tuple[BearingFrame, int] | None:
+        """Add this cycle's frame to the initial view's collection; (the initial view,
+        features it shares with the target) once ``initial_frames`` are in, else None.
+        A stale frame, one sharing fewer than ``min_triplets`` features (a malformed one
+        shares none) or an average that does restarts it."""
+        age = self._frame_age(now)
+        if self.frame is None or age is None or age > self.config.max_frame_age:
+            self._restart_initial(now, "stale frame")
+            return None
+        frame = self.frame
+        if not self._new_frame or (self._initial_frames and frame is self._initial_frames[-1]):
+            return None
+        n = self._shared(frame)
+        if n < self.config.min_triplets:
+            self._restart_initial(now, f"frame seq {frame.seq} shares {n} features with "
+                                  f"the target (min_triplets {self.config.min_triplets})")
+            return None
+        self._initial_frames.append(frame)
+        if len(self._initial_frames) < self.config.initial_frames:
+            return None
+        try:
+            view = average_frames(self._initial_frames)
+        except ValueError as exc:
+            self._restart_initial(now, f"cannot average the frames: {exc}")
+            return None
+        n = self._shared(view)
+        if n < self.config.min_triplets:
+            self._restart_initial(now, f"their average shares {n} features with the target")
+            return None
+        self._initial_frames = []
+        return view, n
+
+    def _restart_initial(self, now: float, cause: str) -> None:
+        """Drop the frames collected for the initial view (counted and logged when there
+        were any)."""
+        if not self._initial_frames:
+            return
+        self._event(now, "initial_view_restart", f"initial view collection restarted after "
+                    f"{len(self._initial_frames)} frames: {cause}",
+                    frames=len(self._initial_frames))
+        self._initial_frames = []
+        self.initial_restarts += 1
 
     def _control(self, now: float) -> tuple[ControlResult | None, Command]:
         if self._mission_last is not None:
@@ -643,10 +708,12 @@ class FirmwareLoop:
 
     def own_counters(self) -> dict[str, int]:
         """The loop's counters: cycles, overruns, missed deadlines, frames it rejected
-        (``bad_frames``, ``bad_frames_<reason>``), holds (``holds``, ``holds_<kind>``)."""
+        (``bad_frames``, ``bad_frames_<reason>``), holds (``holds``, ``holds_<kind>``),
+        restarted collections of the initial view (``initial_view_restarts``)."""
         out = {"cycles": self.cycles, "overruns": self.overruns,
                "missed_deadlines": self.missed_deadlines, "bad_frames": self._loop_bad_total,
-               "holds": sum(self.holds.values())}
+               "holds": sum(self.holds.values()),
+               "initial_view_restarts": self.initial_restarts}
         out.update({f"bad_frames_{r}": n for r, n in self._loop_bad.items()})
         out.update({f"holds_{k}": n for k, n in self.holds.items()})
         return out

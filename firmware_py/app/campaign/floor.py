@@ -5,9 +5,10 @@ The landmarks bounded are those of the run's world (`hil_sim.offline.landmark_wo
 same draw as the run) within the sensor's range of both the start pose and the target
 (the views 1 and 3 that triangulate them). The bound is taken at the target, in the limit
 of many frames of the current view (`crb.floor_covariance`: the robot ends where many
-current frames agree with the single views 1 and 3, whose noise stays). Views 1 and 3
-keep (1 - dropout_ratio) of their information in expectation, times (1 - outlier_ratio)
-when the reference views have wrong matches too (`reference_outliers`)."""
+current frames agree with views 1 and 3, whose noise stays). Views 1 and 3 are each the
+average of `reference_frames` frames (`views.average_frames`), so they carry that many
+frames' information, of which they keep (1 - dropout_ratio) in expectation, times
+(1 - outlier_ratio) when the reference views have wrong matches too (`reference_outliers`)."""
 
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ def final_position_bound(sim: SimulationConfig, initial_pose, seed: int) -> floa
         return None
     keep = 1.0 - sensor_cfg.dropout_ratio
     right = 1.0 - sensor_cfg.outlier_ratio
-    reference = keep * (right if sim.reference_outliers else 1.0)
+    reference = sim.reference_frames * keep * (right if sim.reference_outliers else 1.0)
     bound = position_bound(initial_pose, world.points[seen], math.radians(sensor_cfg.noise_deg),
                            weights=(reference, keep * right, reference), frames=None)
     return bound if math.isfinite(bound) else None
