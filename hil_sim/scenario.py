@@ -44,9 +44,9 @@ from hil_sim.odrive_axis import AxisConfig
 
 #: The bundled scenario files (package data, ``firmware_py.data``).
 SCENARIO_DIR = data_file("scenarios")
-#: Highest time scale of ``camera: rendered``: render + front end take 50-200 ms of wall
-#: time per frame inside the controller's loop cycle (docs/hil.md), i.e. up to
-#: 0.4 simulated s at scale 2 against the base's 0.5 s command watchdog.
+#: Highest time scale of ``camera: rendered``: render + front end take 25-80 ms of wall
+#: time per frame on their own thread (docs/hil.md), i.e. frames up to 0.2 simulated s
+#: old at scale 2, against the loop's max_frame_age.
 RENDERED_MAX_TIME_SCALE = 2.0
 #: Default success tolerances of a HIL run (3 cm, 1 deg).
 POSITION_TOLERANCE_M = 0.03

@@ -4,9 +4,11 @@
 # posts at 2.5-5 m), any heading; the room preset's gains, phi1 estimated, time scale 2
 # (the rendered camera's limit), the loop at 30 Hz as in config/hil-can.yaml (what plain
 # `tt1d hil` runs). The bearings come from the images, so the sensor axes below do not reach
-# the controller. Success: done within 2 cm and 0.3 deg. Real time: about 20 s of wall
-# time per run; one worker, on an otherwise idle machine (under load the render stalls the
-# loop past the base's command watchdog: WATCHDOG_TIMER_EXPIRED faults).
+# the controller. Success: done within 2 cm and 0.3 deg. About 45 s of wall time per run
+# (a homing takes 70-90 simulated s). Render and front end run on their own thread beside
+# the loop, so a slow image is an old frame (a hold past loop.max_frame_age), never a
+# stalled command (docs/hil.md, "Rendered camera"). tests/test_rendered_homing_full.py
+# runs the third pose in CI.
 #   tt1d campaign rendered-hil --out runs/rendered-hil --workers 1
 name: rendered-hil
 scale: room

@@ -11,8 +11,9 @@ process) and by the tests. Apart from `firmware_py.app.wiring` so that a robot's
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 
 from drivers.base import BearingSource
@@ -22,6 +23,8 @@ from firmware_py.app.wiring import Transport, build_loop
 from firmware_py.core.clock import Clock
 from firmware_py.runtime.loop import FirmwareLoop
 from firmware_py.runtime.records import RunRecord
+from firmware_py.runtime.snapshot import ImageTap
+from firmware_py.vision.background import BackgroundBearingSource
 from firmware_py.vision.camera_model import CameraConfig, CameraModel
 from firmware_py.vision.config import FrontendConfig
 from firmware_py.vision.frontend import Frontend, VisionBearingSource
@@ -37,16 +40,20 @@ Pose = tuple[float, float, float]
 class RenderedSource:
     """A rendered camera wired to the vision front end (see `make_rendered_source`).
 
-    source:   the loop's `BearingSource` (`VisionBearingSource` over `camera`).
+    source:   the loop's `BearingSource`: `VisionBearingSource` over `camera`, or (across
+              processes, `build_rendered_source`) that source on its own thread
+              (`BackgroundBearingSource`).
     target:   the `TargetView` in use; `target_frame` is its `BearingFrame` (the loop's
               view 3).
     camera:   the `RenderedCamera` (its `period`, `pose_fn`).
-    renderer: the `Renderer` (its `world`, `world_points` for ground truth)."""
+    renderer: the `Renderer` (its `world`, `world_points` for ground truth).
+    images:   the `ImageTap` keeping the newest image for the run record (None: none)."""
 
-    source: VisionBearingSource
+    source: VisionBearingSource | BackgroundBearingSource
     target: TargetView
     camera: RenderedCamera
     renderer: Renderer
+    images: ImageTap | None = None
 
     @property
     def target_frame(self):
@@ -97,10 +104,19 @@ def build_rendered_source(cfg: Tt1dConfig, sc, clock: Clock, receiver) -> Render
     the controller's ``camera`` and ``vision``, taught at the origin from rendered frames,
     the pose from ``receiver`` (a `hil_sim.truth_udp.TruthPoseReceiver`; None while no
     fresh truth pose: no frame, the loop holds on frame age). ``sc``: the
-    `hil_sim.scenario.Scenario`."""
-    return make_rendered_source(cfg, receiver.pose, clock=clock,
+    `hil_sim.scenario.Scenario`. Render and front end run on their own thread
+    (`BackgroundBearingSource`: the loop keeps its rate and the base's command watchdog
+    fed while an image is made); `images` keeps the newest image for the run record.
+    OpenCV runs single-threaded in this process: its thread pool's fork-join waits for
+    the slowest chunk, which on a loaded machine is a preempted one (one run each at
+    scale 2: frame wall time p90 77 -> 56 ms, max 208 -> 77 ms, holds 2 -> 0)."""
+    cv2.setNumThreads(1)
+    made = make_rendered_source(cfg, receiver.pose, clock=clock,
                                 seed=np.random.SeedSequence([int(sc.seed), 0x7E4D]),
                                 scene=sc.scene, render=sc.render)
+    tap = ImageTap(made.camera)
+    source = BackgroundBearingSource(VisionBearingSource(tap, made.source.frontend))
+    return replace(made, source=source, images=tap)
 
 
 @dataclass

@@ -26,7 +26,7 @@ import signal
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -59,8 +59,6 @@ from firmware_py.app.rendered import build_rendered_source
 from firmware_py.app.usage import UsageError
 from firmware_py.app.wiring import build_loop, make_clock
 from firmware_py.core.clock import ScaledClock
-from firmware_py.runtime.snapshot import ImageTap
-from firmware_py.vision.frontend import VisionBearingSource
 from hil_sim.scenario import Scenario, ScenarioError, load_scenario
 from hil_sim.truth_udp import TruthPoseReceiver
 
@@ -300,11 +298,7 @@ class HilRun:
                 self.rendered = build_rendered_source(cfg, sc, clock, self.receiver)
                 log.info("hil: rendered camera, %d features taught at the target, %g Hz",
                          len(self.rendered.target_frame), sc.render.frame_rate_hz)
-            tap = None
-            if self.rendered is not None:
-                tap = ImageTap(self.rendered.camera)
-                self.rendered = replace(self.rendered, source=VisionBearingSource(
-                    tap, self.rendered.source.frontend))
+            tap = self.rendered.images if self.rendered is not None else None
             rendered, sim = self.rendered, self.sim
             self.built = build_loop(cfg, clock=clock, record_name="hil",
                                     source=rendered.source if rendered else None,
