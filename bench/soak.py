@@ -25,7 +25,7 @@ run faulted, RSS growth <= 10 %. Homing success under the injected traffic is re
 not required. Usage::
 
     python bench/soak.py                    # >= 2 simulated hours (about 30 min here)
-    python bench/soak.py --ci --json        # about 60 s, what tests/test_soak.py runs
+    python bench/soak.py --ci --json        # about 80 s, what tests/test_soak.py runs
 """
 
 from __future__ import annotations
@@ -208,16 +208,27 @@ class Injector(threading.Thread):
             self._k += 1
             if request is None:
                 continue
+            sim = self.hil.sim                 # the simulator this burst is aimed at
             self.worker.stdin.write(json.dumps(request) + "\n")
             self.worker.stdin.flush()
             reply = json.loads(self.worker.stdout.readline() or '{"error": "burst process gone"}')
             self.sent.update(reply.get("sent", {}))
             if "error" in reply:
-                sim = self.hil.sim
-                if sim is not None and not sim.alive():
+                if self._ended(sim):
                     self.target_gone += 1     # the run's simulator has ended (or was killed)
                 else:
                     self.errors[reply["error"]] += 1
+
+    def _ended(self, sim, grace_s: float = 1.0) -> bool:
+        """True when the simulator a refused burst was aimed at is gone, replaced, or exits
+        within ``grace_s`` wall s (a simulator closes its socket before it exits)."""
+        end = time.monotonic() + grace_s
+        while True:
+            if sim is None or sim is not self.hil.sim or not sim.alive():
+                return True
+            if time.monotonic() >= end:
+                return False
+            time.sleep(0.05)
 
 
 def check_record(run_dir: Path | None, cycles: int | None) -> str | None:
@@ -423,7 +434,7 @@ def main(argv=None) -> int:
     sim_seconds = args.sim_hours * 3600.0
     restart, max_wall = args.restart_run, args.max_wall
     if args.ci:
-        sim_seconds, restart, max_wall = 240.0, 2, 150.0
+        sim_seconds, restart, max_wall = 330.0, 2, 150.0
     with tempfile.TemporaryDirectory(prefix="tt1d-soak-") as tmp:
         r = Soak(time_scale=args.time_scale, seed=args.seed, inject_period=args.inject_period,
                  restart_run=restart, root=Path(tmp)).execute(sim_seconds, max_wall)

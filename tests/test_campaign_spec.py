@@ -35,10 +35,21 @@ def problems(data) -> list[str]:
     return info.value.problems
 
 
+def test_per_pose_seeds_give_every_start_its_own_world_and_noise():
+    """``seeds: per_pose``: the i-th start pose runs with seed i (a list crosses every pose
+    with every seed, so one seed gives every pose the same world and noise draws)."""
+    poses = {"random": {"count": 6, "radius_m": [3, 25], "seed": 2}}
+    per_pose = expand(spec(poses=poses, seeds="per_pose"))
+    crossed = expand(spec(poses=poses, seeds=[0]))
+    assert [r.seed for r in per_pose] == list(range(6)) and {r.seed for r in crossed} == {0}
+    assert [(r.x0, r.z0) for r in per_pose] == [(r.x0, r.z0) for r in crossed]
+    assert len(expand(spec(poses=poses, seeds="per_pose", noise_deg=[0.2, 0.5]))) == 12
+
+
 def test_presets_fill_what_the_file_leaves_out():
     s = spec()
     p = PRESETS["room"]
-    assert (s.rate_hz, s.duration_s, s.noise_deg, s.landmarks) == (10.0, 80.0, [0.2], [60])
+    assert (s.rate_hz, s.duration_s, s.noise_deg, s.landmarks) == (10.0, 150.0, [0.2], [60])
     assert (s.success.position_m, s.success.heading_deg) == (0.03, 1.0)
     assert s.controller.tau == p.controller["tau"] == 12.0 and s.seeds == [0]
     s = spec(controller={"k_w": 2.0}, seeds=3, noise_deg=0.5, scale="paper")
@@ -92,7 +103,7 @@ def test_grid_leaves_out_the_target_and_random_is_seeded():
     ({**BASE, "landmarks": []}, ["landmarks: list should have at least 1 item"]),
     ({**BASE, "seeds": 0}, ["seeds: an integer N means the seeds 0..N-1"]),
     ({**BASE, "seeds": [1, 1]}, ["seeds: item 1 repeats item 0"]),
-    ({**BASE, "seeds": "abc"}, ["seeds: input should be a valid list"]),
+    ({**BASE, "seeds": "abc"}, ["seeds: give a list of seeds, an integer N or 'per_pose'"]),
     ({**BASE, "sucess": {}}, ["sucess: unknown key; did you mean 'success'?"]),
     ({**BASE, "poses": {"list": [[0, 0, 0]]}}, ["poses.list[0]: the start position coincides"]),
     ({**BASE, "poses": {"list": [[1, 2]]}}, ["poses.list[0][2]: value is missing"]),

@@ -35,16 +35,26 @@ ORIENTATION_TIMEOUT = (14.085, 14.029, -147.81)
 ROOM_SHORT = (-0.468, 2.889, 168.44)
 #: ci-paper run 37: a near-radial bootstrap, keyframes on one line, phi1 refined 2 deg off
 RADIAL_TAIL = (-3.015, -10.059, 161.29)
-#: the bootstrap speed of the campaigns that showed the stall, m/s
-OLD_BOOTSTRAP_SPEED = 0.1
+#: the bootstrap of the campaigns that showed the stall: 0.1 m/s, straight on, 40 s
+OLD_BOOTSTRAP = {"bootstrap_speed": 0.1, "bootstrap_dogleg_after": None,
+                 "bootstrap_max_duration": 40.0}
+#: paper-catchment runs 749 and 875 with one seed for all: 24 m out, heading away from
+#: the target; the 40 s straight bootstrap faulted
+#: paper-catchment run 4 (its own seed, 4): the position step ended 1.4 cm aside
+LATERAL_END = (-3.208, -13.813, -24.41)
+FAR_RADIAL = [(24.109, 5.142, 162.81), (-23.234, -9.192, -175.19)]
+#: the reference views of those campaigns: one frame each (docs/estimation.md,
+#: "Reference views from several frames")
+ONE_FRAME = {"reference_frames": 1}
 
 
-def campaign_run(name, pose, seed=0, **controller):
+def campaign_run(name, pose, seed=0, simulation=None, **controller):
     """The run of campaign ``name`` from pose (x m, z m, phi deg), controller keys over
-    the spec's; returns its result row."""
+    the spec's (and `simulation` keys over its simulation's); returns its result row."""
     spec = load_spec(name)
     settings = spec.settings()
     settings["controller"] = {**settings["controller"], **controller}
+    settings["simulation"] = {**settings["simulation"], **(simulation or {})}
     p = {"x0": pose[0], "z0": pose[1], "phi0_deg": pose[2], "noise_deg": spec.noise_deg[0],
          "outlier_ratio": spec.outlier_ratio[0], "landmarks": spec.landmarks[0],
          "dropout_ratio": 0.0, "seed": seed}
@@ -53,18 +63,32 @@ def campaign_run(name, pose, seed=0, **controller):
 
 @pytest.mark.parametrize("pose", [STALL, POSITION_TIMEOUT, ORIENTATION_TIMEOUT])
 def test_a_bootstrap_that_never_trusts_its_estimate_faults_within_its_bounds(pose):
-    """With the campaign's old bootstrap (0.1 m/s for at most 40 s) the baseline test never
-    passes: the run ends in the bootstrap fault at 40 s with its reason, and never further
-    from the target than it started plus the bootstrap's distance bound."""
-    row = campaign_run("paper-catchment", pose, bootstrap_speed=OLD_BOOTSTRAP_SPEED)
-    max_s, max_m = ControllerConfig(bootstrap_speed=OLD_BOOTSTRAP_SPEED).phase_bounds()[
-        "bootstrap"]
+    """With the campaign's old bootstrap (0.1 m/s for at most 40 s) and its one frame per
+    reference view the baseline test never passes: the run ends in the bootstrap fault at
+    40 s with its reason, and never further from the target than it started plus the
+    bootstrap's distance bound. (With 10 frames per reference view two of the three
+    starts pass the baseline test even at 0.1 m/s.)"""
+    row = campaign_run("paper-catchment", pose, simulation=ONE_FRAME, **OLD_BOOTSTRAP)
+    max_s, max_m = ControllerConfig(**OLD_BOOTSTRAP).phase_bounds()["bootstrap"]
     assert not row["success"] and not row["done"] and row["final_phase"] == "bootstrap"
     assert row["failure"].startswith("bootstrap: no trustworthy estimate after 40.0 s / "
                                      "4.00 m travelled (bounds 40 s, 5 m)"), row["failure"]
     assert row["duration_s"] <= max_s + 0.05
     start = math.hypot(pose[0], pose[1])
     assert math.hypot(row["final_x"], row["final_z"]) <= start + max_m
+
+
+@pytest.mark.parametrize("pose", FAR_RADIAL)
+def test_far_radial_starts_home_with_the_dogleg(pose):
+    """One frame per reference view and the seed they faulted with: a 40 s straight
+    bootstrap faults; today's (a 90 deg dogleg after 28 s, at most 90 s) homes within
+    2 cm and 0.3 deg."""
+    old = campaign_run("paper-catchment", pose, simulation=ONE_FRAME,
+                       bootstrap_dogleg_after=None, bootstrap_max_duration=40.0)
+    assert old["failure"].startswith("bootstrap: no trustworthy estimate after 40.0 s")
+    row = campaign_run("paper-catchment", pose, simulation=ONE_FRAME)
+    assert row["done"] and row["failure"] is None, row["failure"]
+    assert row["position_error_m"] <= 0.02 and row["heading_error_deg"] <= 0.3
 
 
 @pytest.mark.parametrize("pose", [STALL, POSITION_TIMEOUT, ORIENTATION_TIMEOUT])
@@ -137,6 +161,16 @@ def _drive(ctl, until, dt=0.05, t_end=400.0, trustworthy=lambda out: True):
     raise AssertionError(f"not reached by t={t_end} s: {out}")
 
 
+def test_a_lateral_offset_at_the_end_of_the_position_step_is_removed():
+    """paper-catchment run 4 with its own seed: the bounded law reached zero depth with
+    the target 1.4 cm aside and could not turn toward it (its turn follows the depth's
+    sign, which the noise flips); the run ended 1.68 cm off. The final approach (measure,
+    turn, drive; docs/control.md) ends it within 1 cm."""
+    row = campaign_run("paper-catchment", LATERAL_END, seed=4)
+    assert row["done"] and row["failure"] is None, row["failure"]
+    assert row["position_error_m"] < 0.010 and row["heading_error_deg"] < 0.3
+
+
 def test_a_position_step_without_usable_estimates_faults_after_its_duration_bound():
     """Estimates untrustworthy from the middle of the position step on: the step cannot
     reach tau (its law is never stepped) and faults at position_max_duration."""
@@ -150,10 +184,10 @@ def test_a_position_step_without_usable_estimates_faults_after_its_duration_boun
 
     t, out, _ = _drive(ctl, lambda o: bool(o.fault), trustworthy=trust)
     max_s, max_m = cfg.phase_bounds()["position"]
-    assert max_s == 2.5 * cfg.tau and max_m == 5.0 * cfg.metric_normaliser
+    assert max_s == 1.25 * (cfg.tau + 60.0) and max_m == 5.0 * cfg.metric_normaliser
     assert out.phase == "position" and not out.valid and (out.v, out.w) == (0.0, 0.0)
-    assert out.fault.startswith("position: not finished after 50.0") and \
-        "(bounds 50 s, 50 m)" in out.fault, out.fault
+    assert out.fault.startswith("position: not finished after 100.0") and \
+        "(bounds 100 s, 50 m)" in out.fault, out.fault
     assert ctl.step(t + 1.0, _metric(C1)).fault == out.fault      # latched until reset
     ctl.reset()
     assert not ctl.step(0.0, _metric(C1)).fault
@@ -186,12 +220,12 @@ def test_an_orientation_step_without_usable_estimates_faults():
 
 def test_the_bounds_are_derived_from_the_configuration():
     paper = ControllerConfig().phase_bounds()
-    assert paper == {"bootstrap": (40.0, 10.0), "align": (120.0, 1.0),
+    assert paper == {"bootstrap": (90.0, 22.5), "align": (120.0, 1.0),
                      "position": (250.0, 50.0), "orientation": (180.0, 1.0)}
     room = load_spec("room-catchment").controller.phase_bounds()
     assert room["bootstrap"] == (25.0, pytest.approx(1.5625))
-    assert room["position"] == (30.0, pytest.approx(7.5))
+    assert room["position"] == (90.0, pytest.approx(7.5))
     given = ControllerConfig(bootstrap_max_distance=3.0, position_max_duration=9.0,
                              turn_max_distance=0.2).phase_bounds()
-    assert given["bootstrap"] == (40.0, 3.0) and given["position"][0] == 9.0
+    assert given["bootstrap"] == (90.0, 3.0) and given["position"][0] == 9.0
     assert given["align"][1] == given["orientation"][1] == 0.2

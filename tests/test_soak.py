@@ -1,4 +1,4 @@
-"""bench/soak.py: the CI-sized soak (about 60 s of back-to-back HIL homings under garbage,
+"""bench/soak.py: the CI-sized soak (about 80 s of back-to-back HIL homings under garbage,
 spoofs and floods, one simulator restart) ends with every record complete and the memory
 flat; and its record check catches what a lost record looks like."""
 

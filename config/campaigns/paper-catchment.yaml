@@ -1,7 +1,7 @@
 # The catchment at the paper's scale: 1000 start poses drawn uniformly by area 3-25 m
-# from the target, any heading, one seed each; section V's scene (100 landmarks 10-30 m),
+# from the target, any heading, its own seed each; section V's scene (100 landmarks 10-30 m),
 # 0.2 deg bearing noise, 20 % wrong matches, 20 Hz, aligned strategy, phi1 estimated.
-# Success: done within 10 cm and 1 deg. About 12 min on two cores (0.7 s per run, compiled estimator).
+# Success: issue 14's goal, done within 2 cm and 0.3 deg. About 15 min on two cores.
 #   tt1d campaign paper-catchment --out runs/paper-catchment
 name: paper-catchment
 scale: paper
@@ -15,5 +15,5 @@ poses:
 noise_deg: [0.2]
 outlier_ratio: [0.2]
 landmarks: [100]
-seeds: [0]
-success: {position_m: 0.10, heading_deg: 1.0}
+seeds: per_pose          # seed i for the i-th pose: its own world, noise and wrong matches
+success: {position_m: 0.02, heading_deg: 0.3}

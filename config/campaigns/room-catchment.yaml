@@ -10,7 +10,7 @@ strategy: aligned
 tensor: bearings
 phi1: estimated
 rate_hz: 10
-duration_s: 80
+duration_s: 150
 poses:
   random: {count: 500, radius_m: [0.5, 3.0], seed: 1}
 noise_deg: [0.2]

@@ -9,7 +9,7 @@ strategy: aligned
 tensor: bearings
 phi1: estimated
 rate_hz: 10
-duration_s: 80
+duration_s: 150
 poses:
   list:                   # x m, z m, phi deg
     - [-0.55, -1.35, -35.0]

@@ -10,15 +10,18 @@ Strategies (docs/control.md):
   initial tensor, switching (latched) to the bounded law (16) with g(T) = T222 - T211 when
   the scale-free |det(M) * T_N^m| < Th; step 2 (t > tau) = eq. (18).
 * ``aligned`` (default): bootstrap (a short bounded arc until the estimate is trustworthy
-  and phi1 is determined) -> align (rotate in place until the target is straight ahead)
-  -> position (step 1 on the outputs rotated into the initial view's target frame,
-  references from the tensor at that moment) -> orientation (w = -k_w * heading, any
-  heading up to +-180 deg, heading = atan2 from the tensor) -> done.
+  and phi1 is determined; a 90 deg dogleg if that takes long) -> align (rotate in place
+  until the target is straight ahead) -> position (step 1 on the outputs rotated into the
+  initial view's target frame, references from the tensor at that moment; after tau the
+  final approach, `firmware_py.core.final_approach`: measure still, turn, drive) ->
+  orientation (w = -k_w * heading, any heading up to +-180 deg, heading = atan2 from the
+  tensor) -> done.
 
 Departures from the printed paper, each configurable and tested (docs/control.md): M from
 eq. (7) (lower-left +sin(phi1)/T_N, not the printed minus), scale-free switching test,
 T_N^m in M replaced by the gain `metric_normaliser`, optional boundary layer sat(s/eps),
-a heading law instead of eq. (18) when |phi2| is near or above 90 deg.
+a heading law instead of eq. (18) when |phi2| is near or above 90 deg, the final
+approach after tau.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from firmware_py.core import tensor_pose
+from firmware_py.core.final_approach import FinalApproach
 from firmware_py.core.schema import STRICT
 from firmware_py.core.tensor import TensorError, TensorEstimate, normalize, tensor_rate
 
@@ -39,7 +43,10 @@ __all__ = ["ControlResult", "Controller", "ControllerConfig", "ControlOutput",
 
 #: Numeric code of each law, as reported in `ControlOutput.diagnostics["law"]`.
 LAW_CODES = {"none": 0.0, "bootstrap": 1.0, "align": 2.0, "decoupling": 3.0, "bounded": 4.0,
-             "eq18": 5.0, "heading": 6.0, "done": 7.0}
+             "eq18": 5.0, "heading": 6.0, "done": 7.0, "final": 8.0}
+
+#: Numeric code of the final approach's state (`diagnostics["final_state"]`).
+FINAL_STATES = {"measure": 0.0, "turn": 1.0, "drive": 2.0}
 
 
 class ControllerConfig(BaseModel):
@@ -91,12 +98,18 @@ class ControllerConfig(BaseModel):
     bootstrap_turn_duration: float = Field(10.0, ge=0.0)
     """The arc turns for this long, then the bootstrap drives straight: a long arc would
     curl back and stop the baseline from growing (0.5 deg noise at 10-30 m needs ~3 m), s."""
+    bootstrap_dogleg_after: float | None = Field(28.0, gt=0.0)
+    """Still no trustworthy estimate after this long: the bootstrap turns in place by
+    90 deg and drives on (a start heading straight at or away from the target gains
+    parallax slowly; the perpendicular leg gains it faster), s (None: never)."""
     bootstrap_min_duration: float = Field(0.0, ge=0.0)
-    bootstrap_max_duration: float = Field(40.0, gt=0.0)
-    """After this long without a trustworthy estimate the bootstrap faults (`fault`), s."""
+    bootstrap_max_duration: float = Field(90.0, gt=0.0)
+    """After this long without a trustworthy estimate the bootstrap faults (`fault`), s
+    (starts 24 m out, beyond most landmarks, need 40-55 s at 0.2 m/s and 0.2 deg, over
+    60 s at 0.5 deg)."""
     bootstrap_max_distance: float | None = Field(None, gt=0.0)
     """The bootstrap faults once its commanded path is longer, m (None: 1.25 x
-    bootstrap_speed x bootstrap_max_duration, 10 m with the defaults)."""
+    bootstrap_speed x bootstrap_max_duration, 22.5 m with the defaults)."""
     bootstrap_min_conditioning: float = Field(0.02, ge=0.0)
     """phi1 estimation waits for tensor_pose.conditioning >= this (0 at the start)."""
     align_gain: float = Field(1.0, gt=0.0)
@@ -113,14 +126,26 @@ class ControllerConfig(BaseModel):
     align_timeout)."""
     position_overtime: float | None = Field(None, ge=0.0)
     """aligned: after tau the position step goes on with the reference at 0 until the
-    bounded law is active and |s1| <= position_settle, for at most this long, then
-    orientation starts anyway, s (None: tau). The paper strategy ends the step at tau."""
-    position_settle: float | None = Field(None, gt=0.0)
-    """|s1| (the target depth as a fraction of the initial distance) that ends the
-    position step after tau (None: the boundary layer, 0.001 when that is 0)."""
+    bounded law is active, then the final approach (`firmware_py.core.final_approach`)
+    runs until the target is reached, for at most this long in all, then orientation
+    starts anyway, s (None: max(tau, 60 s)). The paper strategy ends the step at tau."""
+    position_settle: float = Field(5e-5, gt=0.0)
+    """Final approach: every component of the averaged target position (the fraction of
+    the initial distance, over `settle_window` cycles) within max(this, its standard
+    error) ends the position step (1.25 mm at 25 m)."""
+    terminal_time_constant: float = Field(2.0, gt=0.0)
+    """aligned, final approach: T of its drive law v = sat(metric_normaliser * tz / T,
+    bounded_v), a low gain whose loop averages the estimates' frame-to-frame noise (the
+    bounded law's gain M / (eps d) exceeds one per cycle at a few metres), s."""
+    settle_window: int = Field(20, ge=2, le=10_000)
+    """aligned, final approach: cycles averaged by each measure and drive state."""
+    final_iterations: int = Field(4, ge=1, le=100)
+    """aligned, final approach: at most this many measure-turn-drive rounds."""
+    final_turn_tolerance_deg: float = Field(0.5, gt=0.0)
+    """aligned, final approach: a turn ends with the target within this bearing, deg."""
     position_max_duration: float | None = Field(None, gt=0.0)
     """The position step faults after this long (it ends by tau + position_overtime when
-    its estimates are usable), s (None: 2.5 x tau)."""
+    its estimates are usable), s (None: 1.25 x (tau + position_overtime))."""
     position_max_distance: float | None = Field(None, gt=0.0)
     """The position step faults once its commanded path is longer, m (None: 5 x
     metric_normaliser, the controller's scale: 50 m with the paper's gains, 7.5 m with the
@@ -142,6 +167,11 @@ class ControllerConfig(BaseModel):
     max_linear_velocity: float = Field(1.0, gt=0.0)
     max_angular_velocity: float = Field(1.5, gt=0.0)
 
+    def overtime(self) -> float:
+        """`position_overtime` resolved, s."""
+        return (self.position_overtime if self.position_overtime is not None
+                else max(self.tau, 60.0))
+
     def phase_bounds(self) -> dict[str, tuple[float, float]]:
         """Each active phase's (longest duration s, longest commanded path m), the None
         fields resolved as their docstrings say. Beyond either the controller faults."""
@@ -151,7 +181,7 @@ class ControllerConfig(BaseModel):
             "bootstrap": (self.bootstrap_max_duration, self.bootstrap_max_distance
                           or 1.25 * self.bootstrap_speed * self.bootstrap_max_duration),
             "align": (self.align_max_duration or 2.0 * self.align_timeout, turn),
-            "position": (self.position_max_duration or 2.5 * self.tau,
+            "position": (self.position_max_duration or 1.25 * (self.tau + self.overtime()),
                          self.position_max_distance or 5.0 * scale),
             "orientation": (self.orientation_max_duration or 1.5 * self.orientation_timeout,
                             turn),
@@ -249,8 +279,13 @@ class HomingController:
         self._norm_mode = (c.normalisation if c.normalisation != "auto" else
                            ("paper" if c.strategy == "paper" else "geometric"))
         self._bounds = c.phase_bounds()
-        self._overtime = c.position_overtime if c.position_overtime is not None else c.tau
-        self._settle = c.position_settle or (self._eps if self._eps > 0.0 else 0.001)
+        self._overtime = c.overtime()
+        self._final = FinalApproach(
+            window=c.settle_window, settle=c.position_settle, scale=c.metric_normaliser,
+            time_constant=c.terminal_time_constant, max_speed=c.bounded_v,
+            turn_gain=c.align_gain, max_turn_rate=c.heading_rate_max,
+            turn_tolerance=math.radians(c.final_turn_tolerance_deg),
+            iterations=c.final_iterations)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -278,6 +313,9 @@ class HomingController:
         self._path = 0.0                         # commanded path of the current phase, m
         self._path_phase = self.phase            # the phase _path belongs to
         self._cmd: tuple[float, float] | None = None   # (|v| m/s, t s) of the last output
+        self._w_cmd: tuple[float, float] | None = None  # (w rad/s, t s) of the last output
+        self._dogleg: float | None = None        # bootstrap: turned so far in the dogleg, rad
+        self._final_on = False                   # the final approach is running
 
     @property
     def phi1(self) -> float | None:
@@ -436,6 +474,7 @@ class HomingController:
             return self._invalid("time")
         out = self._step_at(t, estimate)
         self._cmd = (abs(out.v), t)
+        self._w_cmd = (out.w, t)
         return out
 
     def _step_at(self, t: float, estimate: TensorEstimate | None) -> ControlOutput:
@@ -540,12 +579,30 @@ class HomingController:
         if self._beyond_bounds(t, at_limit=True):
             return self._faulted()
         diag["conditioning"] = tensor_pose.conditioning(estimate.tensor)
-        turn = c.bootstrap_turn_rate if elapsed < c.bootstrap_turn_duration else 0.0
-        out = self._out(c.bootstrap_speed, turn, "bootstrap", diag)
+        speed, turn = self._bootstrap_motion(t, elapsed)
+        out = self._out(speed, turn, "bootstrap", diag)
         if estimate.sign_known:   # for `_motion_branch`: this cycle's tensor and command
             u = np.asarray(estimate.tensor, dtype=float).reshape(8)
             self._boot_last = (u / float(np.linalg.norm(u)), out.v, out.w, t)
         return out
+
+    def _bootstrap_motion(self, t: float, elapsed: float) -> tuple[float, float]:
+        """(v m/s, w rad/s) of the bootstrap: the arc, then straight; after
+        `bootstrap_dogleg_after` a 90 deg turn in place (at heading_rate_max, the arc's
+        sense), then straight again."""
+        c = self.config
+        if c.bootstrap_dogleg_after is not None and elapsed >= c.bootstrap_dogleg_after:
+            if self._dogleg is None:
+                self._dogleg = 0.0
+            elif self._w_cmd is not None:
+                w_prev, t_prev = self._w_cmd
+                self._dogleg += abs(w_prev) * max(0.0, t - t_prev)
+            if self._dogleg < 0.5 * math.pi:
+                sense = 1.0 if c.bootstrap_turn_rate >= 0.0 else -1.0
+                return 0.0, sense * c.heading_rate_max
+            return c.bootstrap_speed, 0.0
+        turn = c.bootstrap_turn_rate if elapsed < c.bootstrap_turn_duration else 0.0
+        return c.bootstrap_speed, turn
 
     def _align(self, t: float, T: np.ndarray, nrm: float) -> ControlOutput:
         c = self.config
@@ -574,6 +631,7 @@ class HomingController:
         self._y_ini = self._outputs(T)
         self.phase, self._t_phase = "position", t
         self._bounded = False
+        self._final_on = False
 
     def _position(self, t: float, T: np.ndarray, nrm: float) -> ControlOutput:
         c = self.config
@@ -588,9 +646,8 @@ class HomingController:
         yd1, yd2 = self._y_ini[0] * k, self._y_ini[1] * k
         dyd1, dyd2 = self._y_ini[0] * kd, self._y_ini[1] * kd
         s1, s2 = y1 - yd1, y2 - yd2
-        if tp > c.tau and self._bounded and abs(s1) <= self._settle:
-            self.phase, self._t_phase = "orientation", t
-            return self._orientation(t, T, nrm)
+        if tp > c.tau and self._bounded and c.strategy == "aligned":
+            return self._final_approach(t, T, nrm)
         g = c.metric_normaliser
         if c.strategy == "paper":
             m11, m12, m21, m22 = decoupling_matrix(T, self._phi1 or 0.0, g,
@@ -615,6 +672,21 @@ class HomingController:
         v = (m22 * u1 - m12 * u2) / det
         w = (-m21 * u1 + m11 * u2) / det
         return self._out(v, w, "decoupling", diag)
+
+    def _final_approach(self, t: float, T: np.ndarray, nrm: float) -> ControlOutput:
+        """The final approach (`FinalApproach`) on the target's position and the heading;
+        orientation once it is over."""
+        if not self._final_on:
+            self._final.reset()
+            self._final_on = True
+        tx, tz = self._target_xz(T)
+        cmd = self._final.step(tx, tz, self._heading(T))
+        if cmd.done:
+            self.phase, self._t_phase = "orientation", t
+            return self._orientation(t, T, nrm)
+        diag = {**cmd.diagnostics, "phi1": self._phi1 or 0.0, "normaliser": nrm,
+                "final_state": float(FINAL_STATES[cmd.state])}
+        return self._out(cmd.v, cmd.w, "final", diag)
 
     def _orientation(self, t: float, T: np.ndarray, nrm: float) -> ControlOutput:
         c = self.config

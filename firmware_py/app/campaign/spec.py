@@ -34,6 +34,7 @@ from firmware_py.core.clock import TimeScale
 from firmware_py.core.control import ControllerConfig
 from firmware_py.core.schema import STRICT, ConfigError, read_yaml, validate
 from firmware_py.core.tensor import EstimationConfig
+from firmware_py.core.views import REFERENCE_FRAMES
 from firmware_py.data import bundled_names, bundled_yaml, data_file
 from hil_sim.config import (
     PAPER_SCENE,
@@ -78,7 +79,7 @@ PRESETS: dict[str, Preset] = {
     "room": Preset(ROOM_SCENE, {"tau": 12.0, "metric_normaliser": 1.5,
                                 "bootstrap_speed": 0.05, "bootstrap_max_duration": 25.0,
                                 "k_w": 1.0},
-                   10.0, 80.0, 0.03, 1.0, (0.2,), (0.2,), (60,)),
+                   10.0, 150.0, 0.03, 1.0, (0.2,), (0.2,), (60,)),
 }
 
 
@@ -142,8 +143,12 @@ class CampaignSpec(BaseModel):
     tensor:      ``bearings`` (estimated from the sensor) or ``metric`` (ground truth).
     rate_hz:     control and sensing rate, Hz; duration_s: longest run, simulated s.
     poses:       `Poses`; noise_deg, outlier_ratio, landmarks, dropout_ratio: the axes.
-    seeds:       a list, or an integer N meaning 0..N-1 (resolved to the list).
+    seeds:       a list, or an integer N meaning 0..N-1 (resolved to the list), or
+                 ``per_pose``: one seed per start pose, its index (a new world, noise and
+                 wrong matches for every pose; a list crosses every pose with every seed).
     success:     tolerances (`Success`).
+    reference_frames: still frames averaged into the target and the initial view
+                 (`hil_sim.offline.SimulationConfig.reference_frames`; 1: the paper's one).
     timeout_s:   wall-time limit of one run, s (then it is a failed run).
     controller:  controller keys over the preset's (not strategy / phi1_mode);
     estimation:  `EstimationConfig`.
@@ -164,8 +169,9 @@ class CampaignSpec(BaseModel):
     outlier_ratio: RatioAxis
     landmarks: CountAxis
     dropout_ratio: RatioAxis = [0.0]
-    seeds: SeedAxis = [0]
+    seeds: SeedAxis | Literal["per_pose"] = [0]
     success: Success
+    reference_frames: int = Field(default=REFERENCE_FRAMES, ge=1, le=1000)
     timeout_s: float = Field(default=600.0, gt=0.0, le=86_400.0)
     controller: ControllerConfig
     estimation: EstimationConfig = EstimationConfig()
@@ -205,6 +211,8 @@ class CampaignSpec(BaseModel):
     @field_validator("seeds", mode="before")
     @classmethod
     def _seed_count(cls, value):
+        if isinstance(value, str) and value != "per_pose":
+            raise ValueError("give a list of seeds, an integer N or 'per_pose'")
         if isinstance(value, int) and not isinstance(value, bool):
             if not 1 <= value <= MAX_RUNS:
                 raise ValueError(f"an integer N means the seeds 0..N-1: 1 <= N <= {MAX_RUNS}")
@@ -216,7 +224,8 @@ class CampaignSpec(BaseModel):
     def _run_count(cls, seeds, info: ValidationInfo):
         d = info.data
         if all(k in d for k in ("poses", *AXES[:-1])):
-            n = len(seeds) * math.prod(len(d[k]) for k in AXES[:-1])
+            n = (1 if seeds == "per_pose" else len(seeds)) * math.prod(
+                len(d[k]) for k in AXES[:-1])
             n *= d["poses"].count()
             if n > MAX_RUNS:
                 raise ValueError(f"the campaign has {n} runs; at most {MAX_RUNS}")
@@ -257,6 +266,7 @@ class CampaignSpec(BaseModel):
                       "tensor": self.tensor, "world": world.model_dump(mode="json"),
                       "sensor": SensorConfig().model_dump(mode="json"),
                       "reference_outliers": False,
+                      "reference_frames": self.reference_frames,
                       "success_position_m": self.success.position_m,
                       "success_heading_deg": self.success.heading_deg}
         out = {"transport": self.transport, "controller": controller,
@@ -302,15 +312,18 @@ class RunParams:
 
 
 def expand(spec: CampaignSpec) -> list[RunParams]:
-    """Every run of the campaign: poses x noise x outliers x landmarks x dropout x seeds."""
+    """Every run of the campaign: poses x noise x outliers x landmarks x dropout x seeds
+    (``per_pose``: the i-th pose with seed i)."""
     poses = spec.poses.expand()
     for p in poses:
         check_start_pose(p)
+    per_pose = spec.seeds == "per_pose"
     return [RunParams(float(x), float(z), float(phi), float(n), float(o), int(m), float(d),
                       int(s))
-            for (x, z, phi), n, o, m, d, s in itertools.product(
-                poses, spec.noise_deg, spec.outlier_ratio, spec.landmarks,
-                spec.dropout_ratio, spec.seeds)]
+            for i, (x, z, phi) in enumerate(poses)
+            for n, o, m, d, s in itertools.product(
+                spec.noise_deg, spec.outlier_ratio, spec.landmarks, spec.dropout_ratio,
+                [i] if per_pose else spec.seeds)]
 
 
 # ----------------------------------------------------------------------------- files
