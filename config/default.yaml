@@ -20,7 +20,7 @@ controller:
   tau: 12.0                   # s, duration of the position step (paper: 100 s at 10-20 m)
   metric_normaliser: 1.5      # m, about the start distance
   bootstrap_speed: 0.05       # m/s
-  bootstrap_max_duration: 25.0
+  bootstrap_max_duration: 40.0
 
 estimation:
   method: calibrated

@@ -22,7 +22,7 @@ controller:
   tau: 12.0                   # s, duration of the position step
   metric_normaliser: 1.5      # m, about the start distance
   bootstrap_speed: 0.05       # m/s
-  bootstrap_max_duration: 25.0
+  bootstrap_max_duration: 40.0
   phi1_mode: estimated        # the true initial heading stays in the simulator
 
 estimation:

@@ -19,7 +19,7 @@ controller:
   tau: 12.0
   metric_normaliser: 1.5
   bootstrap_speed: 0.05
-  bootstrap_max_duration: 25.0
+  bootstrap_max_duration: 40.0
   phi1_mode: estimated
 
 estimation:

@@ -40,6 +40,8 @@ OLD_BOOTSTRAP = {"bootstrap_speed": 0.1, "bootstrap_dogleg_after": None,
                  "bootstrap_max_duration": 40.0}
 #: paper-catchment runs 749 and 875 with one seed for all: 24 m out, heading away from
 #: the target; the 40 s straight bootstrap faulted
+#: room-annulus-noise05 run 24 (its own seed): the baseline test passed after 25 s
+ROOM_SLOW = (-2.321, 1.823, -69.01)
 #: paper-catchment run 4 (its own seed, 4): the position step ended 1.4 cm aside
 LATERAL_END = (-3.208, -13.813, -24.41)
 FAR_RADIAL = [(24.109, 5.142, 162.81), (-23.234, -9.192, -175.19)]
@@ -89,6 +91,16 @@ def test_far_radial_starts_home_with_the_dogleg(pose):
     row = campaign_run("paper-catchment", pose, simulation=ONE_FRAME)
     assert row["done"] and row["failure"] is None, row["failure"]
     assert row["position_error_m"] <= 0.02 and row["heading_error_deg"] <= 0.3
+
+
+def test_a_slow_room_bootstrap_at_half_a_degree_gets_40_s():
+    """room-annulus-noise05 run 24 (its own seed): at 0.5 deg the baseline test passed
+    after 25 s, the room preset's old bootstrap bound; with 40 s it homes within 3 cm."""
+    old = campaign_run("room-annulus-noise05", ROOM_SLOW, seed=24, bootstrap_max_duration=25.0)
+    assert old["failure"].startswith("bootstrap: no trustworthy estimate after 25.0 s")
+    row = campaign_run("room-annulus-noise05", ROOM_SLOW, seed=24)
+    assert row["done"] and row["failure"] is None, row["failure"]
+    assert row["position_error_m"] <= 0.03
 
 
 @pytest.mark.parametrize("pose", [STALL, POSITION_TIMEOUT, ORIENTATION_TIMEOUT])
@@ -223,7 +235,7 @@ def test_the_bounds_are_derived_from_the_configuration():
     assert paper == {"bootstrap": (90.0, 22.5), "align": (120.0, 1.0),
                      "position": (250.0, 50.0), "orientation": (180.0, 1.0)}
     room = load_spec("room-catchment").controller.phase_bounds()
-    assert room["bootstrap"] == (25.0, pytest.approx(1.5625))
+    assert room["bootstrap"] == (40.0, pytest.approx(2.5))
     assert room["position"] == (90.0, pytest.approx(7.5))
     given = ControllerConfig(bootstrap_max_distance=3.0, position_max_duration=9.0,
                              turn_max_distance=0.2).phase_bounds()

@@ -77,7 +77,7 @@ class Preset:
 PRESETS: dict[str, Preset] = {
     "paper": Preset(PAPER_SCENE, {}, 20.0, 250.0, 0.10, 1.0, (0.2,), (0.2,), (100,)),
     "room": Preset(ROOM_SCENE, {"tau": 12.0, "metric_normaliser": 1.5,
-                                "bootstrap_speed": 0.05, "bootstrap_max_duration": 25.0,
+                                "bootstrap_speed": 0.05, "bootstrap_max_duration": 40.0,
                                 "k_w": 1.0},
                    10.0, 150.0, 0.03, 1.0, (0.2,), (0.2,), (60,)),
 }
