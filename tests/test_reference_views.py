@@ -265,14 +265,20 @@ def test_a_stale_frame_restarts_the_collection():
     for _ in range(5):                        # 0.5 s without frames: stale (0.35 s)
         rig.step(frames=False)
     assert rig.loop.initial_restarts == 1 and rig.loop.phases.phase is Phase.ARMING
+    _assert_initial_is_the_average(rig, 3, 20, rng)
+    assert rig.loop.own_counters()["initial_view_restarts"] == 1
+
+
+def _assert_initial_is_the_average(rig, n, seq0, rng):
+    """Push n fresh noisy frames (seq from seq0): the loop starts the run with their
+    average as the initial view."""
     pushed = []
-    for i in range(3):
-        pushed.append(_noisy(rig.clock.now(), 20 + i, rng))
+    for i in range(n):
+        pushed.append(_noisy(rig.clock.now(), seq0 + i, rng))
         rig.source.push(pushed[-1])
         res = rig.step(frames=False)
     assert res.phase is Phase.BOOTSTRAP
     assert (rig.loop.initial.bearings == average_frames(pushed).bearings).all()
-    assert rig.loop.own_counters()["initial_view_restarts"] == 1
 
 
 def test_a_frame_with_too_few_shared_features_restarts_the_collection():
@@ -315,13 +321,7 @@ def test_garbage_frames_while_collecting_never_crash_the_loop():
         rig.step(frames=False)
         assert rig.loop.phases.phase is Phase.ARMING, g
     assert rig.loop.initial_restarts == 4      # the malformed frames with a finite stamp
-    pushed = []
-    for i in range(12):
-        pushed.append(_noisy(rig.clock.now(), 90 + i, rng))
-        rig.source.push(pushed[-1])
-        res = rig.step(frames=False)
-    assert res.phase is Phase.BOOTSTRAP
-    assert (rig.loop.initial.bearings == average_frames(pushed).bearings).all()
+    _assert_initial_is_the_average(rig, 12, 90, rng)
 
 
 class _FlakyBase(FakeBase):
