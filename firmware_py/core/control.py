@@ -45,9 +45,6 @@ __all__ = ["ControlResult", "Controller", "ControllerConfig", "ControlOutput",
 LAW_CODES = {"none": 0.0, "bootstrap": 1.0, "align": 2.0, "decoupling": 3.0, "bounded": 4.0,
              "eq18": 5.0, "heading": 6.0, "done": 7.0, "final": 8.0}
 
-#: Numeric code of the final approach's state (`diagnostics["final_state"]`).
-FINAL_STATES = {"measure": 0.0, "turn": 1.0, "drive": 2.0}
-
 
 class ControllerConfig(BaseModel):
     """The homing law (config section `controller`). Gains default to the paper's
@@ -312,8 +309,7 @@ class HomingController:
         self._fault_diag: dict[str, float] = {}
         self._path = 0.0                         # commanded path of the current phase, m
         self._path_phase = self.phase            # the phase _path belongs to
-        self._cmd: tuple[float, float] | None = None   # (|v| m/s, t s) of the last output
-        self._w_cmd: tuple[float, float] | None = None  # (w rad/s, t s) of the last output
+        self._cmd: tuple[float, float, float] | None = None  # (v m/s, w rad/s, t s) last out
         self._dogleg: float | None = None        # bootstrap: turned so far in the dogleg, rad
         self._final_on = False                   # the final approach is running
 
@@ -473,8 +469,7 @@ class HomingController:
         if not math.isfinite(t) or (self._last_t is not None and t < self._last_t):
             return self._invalid("time")
         out = self._step_at(t, estimate)
-        self._cmd = (abs(out.v), t)
-        self._w_cmd = (out.w, t)
+        self._cmd = (out.v, out.w, t)
         return out
 
     def _step_at(self, t: float, estimate: TensorEstimate | None) -> ControlOutput:
@@ -533,8 +528,8 @@ class HomingController:
         if self._path_phase != self.phase:
             self._path, self._path_phase = 0.0, self.phase
         if self._cmd is not None:
-            speed, t_cmd = self._cmd
-            self._path += speed * max(0.0, t - t_cmd)
+            v, _, t_cmd = self._cmd
+            self._path += abs(v) * max(0.0, t - t_cmd)
 
     def _beyond_bounds(self, t: float, at_limit: bool) -> bool:
         """Latch the fault when the current phase has outlasted its duration (at_limit:
@@ -594,8 +589,8 @@ class HomingController:
         if c.bootstrap_dogleg_after is not None and elapsed >= c.bootstrap_dogleg_after:
             if self._dogleg is None:
                 self._dogleg = 0.0
-            elif self._w_cmd is not None:
-                w_prev, t_prev = self._w_cmd
+            elif self._cmd is not None:
+                _, w_prev, t_prev = self._cmd
                 self._dogleg += abs(w_prev) * max(0.0, t - t_prev)
             if self._dogleg < 0.5 * math.pi:
                 sense = 1.0 if c.bootstrap_turn_rate >= 0.0 else -1.0
@@ -684,8 +679,7 @@ class HomingController:
         if cmd.done:
             self.phase, self._t_phase = "orientation", t
             return self._orientation(t, T, nrm)
-        diag = {**cmd.diagnostics, "phi1": self._phi1 or 0.0, "normaliser": nrm,
-                "final_state": float(FINAL_STATES[cmd.state])}
+        diag = {**cmd.diagnostics, "phi1": self._phi1 or 0.0, "normaliser": nrm}
         return self._out(cmd.v, cmd.w, "final", diag)
 
     def _orientation(self, t: float, T: np.ndarray, nrm: float) -> ControlOutput:

@@ -30,7 +30,10 @@ import numpy as np
 
 from firmware_py.core.angles import wrap
 
-__all__ = ["FinalApproach", "FinalCommand"]
+__all__ = ["STATE_CODES", "FinalApproach", "FinalCommand"]
+
+#: Numeric code of each state, as reported in ``diagnostics["final_state"]``.
+STATE_CODES = {"measure": 0.0, "turn": 1.0, "drive": 2.0}
 
 #: Cycles of a measure state skipped before averaging (the base comes to rest).
 STILL_CYCLES = 2
@@ -39,13 +42,17 @@ STILL_CYCLES = 2
 @dataclass
 class FinalCommand:
     """One cycle of the final approach: v m/s, w rad/s, state ("measure", "turn",
-    "drive"), done (the approach is over), diagnostics."""
+    "drive"), done (the approach is over), diagnostics (with the state's code,
+    `STATE_CODES`, as ``final_state``)."""
 
     v: float
     w: float
     state: str
     done: bool
     diagnostics: dict[str, float]
+
+    def __post_init__(self) -> None:
+        self.diagnostics["final_state"] = STATE_CODES[self.state]
 
 
 class FinalApproach:
@@ -95,10 +102,10 @@ class FinalApproach:
     def _measure(self, tx: float, tz: float, heading: float) -> FinalCommand:
         if self._skip > 0:
             self._skip -= 1
-            return FinalCommand(0.0, 0.0, "measure", False, {"final_round": self.round})
+            return FinalCommand(0.0, 0.0, "measure", False, {"final_round": float(self.round)})
         self._samples.append((tx, tz, heading))
         if len(self._samples) < self.window:
-            return FinalCommand(0.0, 0.0, "measure", False, {"final_round": self.round})
+            return FinalCommand(0.0, 0.0, "measure", False, {"final_round": float(self.round)})
         a = np.array(self._samples, dtype=float)
         h0 = float(a[0, 2])
         a[:, 2] = h0 + np.array([wrap(h - h0) for h in a[:, 2].tolist()])
