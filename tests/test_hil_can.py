@@ -187,8 +187,8 @@ def test_controller_faults_cleanly_when_the_simulator_is_killed(hil, bus):
 
 
 def test_controller_faults_and_the_wheels_stop_when_heartbeats_stop(hil, bus):
-    code, s, _ = hil("--scenario", str(SCENARIOS / "can-heartbeats-stop.yaml"), *bus)
-    assert code == 1 and s["loop_result"] == "fault"
+    code, s, err = hil("--scenario", str(SCENARIOS / "can-heartbeats-stop.yaml"), *bus)
+    assert code == 1 and s.get("loop_result") == "fault", (code, s, err[-3000:])
     assert "heartbeat timeout" in s["fault"], s["fault"]
     inj_t = s["injected"][0]["loop_t"]
     fault_t = next(tr["t"] for tr in s["transitions"] if tr["to"] == "fault")
