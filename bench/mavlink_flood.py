@@ -42,18 +42,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from mavlink_path import free_udp_port, stop_vehicle  # noqa: E402 - bench/, beside this file
+
 from drivers.config import MavlinkTransportConfig  # noqa: E402
 from drivers.mavlink_protocol import ensure_mavlink2  # noqa: E402
 from drivers.mavlink_rover import MavlinkRoverDriver  # noqa: E402
 
 GOAL_DURING_PCT = 5.0
 GOAL_AFTER_PCT = 1.0   # "none": within the rate's scheduling noise
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # ------------------------------------------------------------------ flood process
@@ -186,14 +182,8 @@ def run(args) -> dict:
         drv.stop()
         drv.close()
         for proc in (flood, vehicle):
-            if proc is None:
-                continue
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
+            if proc is not None:
+                stop_vehicle(proc)
     setpoints = [float(line.split()[1]) for line in setpoint_log.read_text().splitlines()
                  if line.startswith("setpoint")]
     return summarise(args, cycles, setpoints, ready, flood_done, counters, fault)
