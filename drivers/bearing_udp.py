@@ -50,7 +50,6 @@ from collections.abc import Callable
 
 import numpy as np
 
-from drivers.base import BearingSource
 from drivers.config import BEARING_UDP_PORT, BearingUdpConfig
 from drivers.datagram_guard import (
     DUPLICATE,
@@ -63,6 +62,7 @@ from drivers.datagram_guard import (
 )
 from drivers.udp_drops import DropCountingReceiver
 from firmware_py.core.frames import BadFrameError, BearingFrame
+from firmware_py.core.ports import BearingSource
 
 log = logging.getLogger("tt1d.bearing_udp")
 

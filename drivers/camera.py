@@ -11,7 +11,7 @@ Frames are converted to 2-D uint8 grey images and stamped with the injected cloc
 * directory: its image files (``.png``, ``.jpg``, ``.jpeg``, ``.bmp``, ``.tif``,
   ``.tiff``, ``.pgm``) in name order, paced at `fps`.
 
-`open()` raises `drivers.base.DriverError` if the source cannot be opened or gives no
+`open()` raises `firmware_py.core.ports.DriverError` if the source cannot be opened or gives no
 first frame within `open_timeout`; a source that fails later sets `error` and makes
 `grab()` raise `DriverError` (the vision bearing source turns that into "no frame" and
 a status, so the loop holds with zero command).
@@ -28,8 +28,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from drivers.base import CapturedFrame, DriverError, FrameGrabber
 from drivers.config import CaptureConfig
+from firmware_py.core.ports import CapturedFrame, DriverError, FrameGrabber
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm")
 

@@ -19,8 +19,8 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
-from drivers.base import BaseDriver, BaseFeedback, BearingSource, DriverError
 from firmware_py.core.frames import BearingFrame
+from firmware_py.core.ports import BaseDriver, BaseFeedback, BearingSource, DriverError
 
 
 class FakeBase(BaseDriver):

@@ -10,7 +10,7 @@ by `ensure_mavlink2`.
 
 Frame mapping (docs/mavlink.md, tested in tests/test_mavlink_rover.py):
 * paper: v along the body forward axis (m/s); w = phi' > 0 turns counter-clockwise seen
-  from above (NOTES §1, drivers.base).
+  from above (NOTES §1, firmware_py.core.ports).
 * MAVLink body frame FRD / NED: yaw rate > 0 turns clockwise seen from above (heading
   towards east from north). Hence vx = v, vy = 0, yaw_rate = -w.
 * world: north = z, east = x, yaw = -phi (`pose_to_ned` / `ned_to_pose`).

@@ -42,7 +42,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from drivers.base import NOTIFY_SEVERITY_INFO, BaseDriver, BaseFeedback, DriverError
 from drivers.config import MavlinkTransportConfig
 from drivers.mavlink_protocol import (
     DRIVER_STREAMS,
@@ -63,6 +62,7 @@ from drivers.mavlink_protocol import (
     result_name,
 )
 from drivers.mavlink_tlog import TlogWriter
+from firmware_py.core.ports import NOTIFY_SEVERITY_INFO, BaseDriver, BaseFeedback, DriverError
 
 mavlink = ensure_mavlink2()
 log = logging.getLogger("tt1d.mavlink")

@@ -8,7 +8,7 @@ import struct
 import time
 from collections.abc import Callable
 
-from drivers.base import DriverError
+from firmware_py.core.ports import DriverError
 
 
 class TlogWriter:

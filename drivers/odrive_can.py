@@ -55,9 +55,9 @@ from typing import Protocol
 import can
 
 from drivers import cansimple as cs
-from drivers.base import BaseDriver, BaseFeedback, DriverError
 from drivers.config import CanTransportConfig
 from firmware_py.core.kinematics import body_velocity, wheel_speeds
+from firmware_py.core.ports import BaseDriver, BaseFeedback, DriverError
 
 
 class RobotGeometry(Protocol):

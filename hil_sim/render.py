@@ -32,8 +32,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from drivers.base import CapturedFrame, DriverError, FrameGrabber
 from firmware_py.core.angles import wrap_array
+from firmware_py.core.ports import CapturedFrame, DriverError, FrameGrabber
 from firmware_py.vision.camera_model import CameraConfig, CameraModel
 from hil_sim.config import RenderConfig, SceneConfig
 

@@ -35,7 +35,6 @@ import can
 import numpy as np
 import yaml
 
-from drivers.base import BaseFeedback
 from drivers.bearing_udp import decode_frame, encode_frame
 from drivers.cansimple import CanSimpleError, Cmd, arbitration_id, protocol
 from drivers.config import MavlinkTransportConfig
@@ -44,6 +43,7 @@ from drivers.mavlink_rover import MavlinkRoverDriver
 from firmware_py.app.campaign.spec import SpecError, expand, load_spec, validate_spec
 from firmware_py.app.config import load_config, resolved, validate_config
 from firmware_py.core.frames import BearingFrame
+from firmware_py.core.ports import BaseFeedback
 from firmware_py.core.schema import MAX_STRING_CHARS, ConfigError
 from firmware_py.data import data_file
 from firmware_py.vision.camera_model import CameraConfig, CameraModel

@@ -13,9 +13,9 @@ import argparse
 import json
 import time
 
-from drivers.base import DriverError
 from drivers.config import MavlinkTransportConfig
 from drivers.mavlink_rover import MavlinkRoverDriver
+from firmware_py.core.ports import DriverError
 
 COUNTERS = ("rx", "ignored_foreign", "bad_data", "tx_setpoints")
 

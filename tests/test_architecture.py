@@ -29,7 +29,7 @@ def test_runtime_and_core_load_no_driver_simulator_or_heavy_library():
                           "firmware_py.runtime.records, firmware_py.core.estimator, "
                           "firmware_py.core.control")
     assert _loaded(mods, ("hil_sim", "firmware_py.vision", "firmware_py.app") + HEAVY) == []
-    assert _loaded(mods, ("drivers",)) == ["drivers", "drivers.base"]
+    assert _loaded(mods, ("drivers",)) == []
 
 
 def test_reading_a_configuration_loads_only_section_schemas():
@@ -42,7 +42,7 @@ def test_reading_a_configuration_loads_only_section_schemas():
                           "load_config(None)")
     assert _loaded(mods, HEAVY) == []
     assert _loaded(mods, ("hil_sim",)) == ["hil_sim", "hil_sim.config"]
-    assert _loaded(mods, ("drivers",)) == ["drivers", "drivers.base", "drivers.config"]
+    assert _loaded(mods, ("drivers",)) == ["drivers", "drivers.config"]
     assert _loaded(mods, ("firmware_py.vision",)) == [
         "firmware_py.vision", "firmware_py.vision.camera_model", "firmware_py.vision.config"]
 

@@ -14,12 +14,12 @@ import can
 import pytest
 from test_loop_support import Rig, ScriptedController, frame
 
-from drivers.base import BaseDriver, BearingSource
 from drivers.bearing_udp import BearingUdpSender, BearingUdpSource
 from drivers.config import BearingUdpConfig, CanTransportConfig
 from drivers.fakes import FakeBase
 from drivers.odrive_can import OdriveCanDriver
 from firmware_py.core.control import ControlOutput
+from firmware_py.core.ports import BaseDriver, BearingSource
 from firmware_py.core.robot import RobotConfig
 from firmware_py.runtime.loop import bad_frames_by_reason, hold_kind
 from firmware_py.runtime.mcap_read import read_mcap

@@ -9,9 +9,9 @@ import math
 import numpy as np
 from test_loop_support import FakeEstimator, QueueBearingSource, Rig, ScriptedController
 
-from drivers.base import NOTIFY_SEVERITY_ERROR, BaseDriver, BaseFeedback, BearingSource
 from firmware_py.core.control import ControllerConfig, ControlOutput, HomingController
 from firmware_py.core.estimator import MetricEstimator, OnlineEstimator
+from firmware_py.core.ports import NOTIFY_SEVERITY_ERROR, BaseDriver, BaseFeedback, BearingSource
 from firmware_py.core.tensor import TensorEstimate, metric_tensor
 from firmware_py.runtime.phases import Phase
 

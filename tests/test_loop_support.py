@@ -8,11 +8,11 @@ import threading
 
 import numpy as np
 
-from drivers.base import BearingSource
 from drivers.fakes import FakeBase
 from firmware_py.core.clock import SimClock
 from firmware_py.core.control import ControlOutput
 from firmware_py.core.frames import BearingFrame
+from firmware_py.core.ports import BearingSource
 from firmware_py.core.robot import RobotConfig
 from firmware_py.core.tensor import TensorEstimate
 from firmware_py.runtime.loop import FirmwareLoop, LoopConfig

@@ -393,7 +393,7 @@ def test_bad_pinning_config_is_refused(bad):
 
 
 def test_an_unresolvable_vehicle_address_is_a_driver_error():
-    from drivers.base import DriverError
+    from firmware_py.core.ports import DriverError
     d = MavlinkRoverDriver(MavlinkTransportConfig(
         connection=f"udpin:127.0.0.1:{free_udp_port()}", vehicle_address="no-such-host.invalid:1"))
     with pytest.raises(DriverError, match="cannot resolve vehicle_address"):

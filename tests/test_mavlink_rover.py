@@ -16,7 +16,6 @@ import pytest
 from mavlink_peer import Peer
 from pydantic import ValidationError
 
-from drivers.base import DriverError
 from drivers.config import MavlinkTransportConfig
 from drivers.mavlink_protocol import (
     ROVER_MODES,
@@ -28,6 +27,7 @@ from drivers.mavlink_protocol import (
     pose_to_ned,
 )
 from drivers.mavlink_rover import MavlinkRoverDriver
+from firmware_py.core.ports import DriverError
 from hil_sim.config import PlantConfig
 from hil_sim.mavlink_vehicle import MavlinkVehicle, MavlinkVehicleConfig
 

@@ -24,12 +24,12 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from drivers.base import CapturedFrame, FrameGrabber
 from firmware_py.app.cli import main as cli_main
 from firmware_py.app.config import Tt1dConfig, validate_config
 from firmware_py.app.foxglove_layout import LAYOUT_FILE, layout_json
 from firmware_py.app.wiring import build_loop
 from firmware_py.core.clock import SimClock
+from firmware_py.core.ports import CapturedFrame, FrameGrabber
 from firmware_py.core.schema import parse_yaml
 from firmware_py.data import data_file
 from firmware_py.runtime.mcap_read import read_mcap_telemetry

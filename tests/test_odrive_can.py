@@ -15,10 +15,10 @@ import pytest
 from pydantic import ValidationError
 
 from drivers import cansimple as cs
-from drivers.base import DriverError
 from drivers.config import CanTransportConfig
 from drivers.odrive_can import OdriveCanDriver
 from firmware_py.core.kinematics import wheel_speeds
+from firmware_py.core.ports import DriverError
 from firmware_py.core.robot import RobotConfig
 from hil_sim.can_node import BaseNode, CanNodeConfig
 from hil_sim.odrive_axis import AxisConfig

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from drivers.base import CapturedFrame
 from firmware_py.core.angles import wrap_array
+from firmware_py.core.ports import CapturedFrame
 from firmware_py.core.tensor import bearings_of_points
 from firmware_py.vision.camera_model import CameraConfig, CameraModel
 from hil_sim.config import RenderConfig, SceneConfig

@@ -10,12 +10,12 @@ import time
 import numpy as np
 import pytest
 
-from drivers.base import CapturedFrame, DriverError, FrameGrabber
 from drivers.camera import CameraCapture
 from drivers.config import CaptureConfig
 from firmware_py.app.config import load_config
 from firmware_py.app.rendered import build_rendered_loop
 from firmware_py.core.clock import SimClock
+from firmware_py.core.ports import CapturedFrame, DriverError, FrameGrabber
 from firmware_py.runtime.loop import Phase
 from hil_sim.render import RenderedCamera
 

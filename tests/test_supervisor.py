@@ -11,9 +11,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_loop_support import Rig, ScriptedController, estimate
 
-from drivers.base import BaseFeedback, DriverError
 from firmware_py.core.control import ControlOutput
 from firmware_py.core.kinematics import wheel_speeds
+from firmware_py.core.ports import BaseFeedback, DriverError
 from firmware_py.core.robot import AngularLimits, AxisLimits, LinearLimits, RobotConfig
 from firmware_py.runtime.phases import Phase
 from firmware_py.runtime.supervisor import Supervisor, SupervisorConfig

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from drivers.base import CapturedFrame, DriverError, FrameGrabber
 from firmware_py.core.angles import wrap_array
 from firmware_py.core.frames import BearingFrame
+from firmware_py.core.ports import CapturedFrame, DriverError, FrameGrabber
 from firmware_py.core.tensor import bearings_of_points
 from firmware_py.core.views import form_triplets
 from firmware_py.vision.camera_model import CameraConfig, CameraModel

@@ -12,11 +12,11 @@ import threading
 import numpy as np
 import pytest
 
-from drivers.base import BearingSource
 from firmware_py.app.config import Tt1dConfig
 from firmware_py.app.rendered import build_rendered_source
 from firmware_py.core.clock import SimClock
 from firmware_py.core.frames import BearingFrame
+from firmware_py.core.ports import BearingSource
 from firmware_py.vision.background import BackgroundBearingSource
 from hil_sim.scenario import Scenario
 

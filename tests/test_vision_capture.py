@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.base import DriverError
 from drivers.camera import CameraCapture, to_grey
 from drivers.config import CaptureConfig
+from firmware_py.core.ports import DriverError
 
 
 def _images(n, h=48, w=64):

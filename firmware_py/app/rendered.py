@@ -16,11 +16,11 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from drivers.base import BearingSource
 from drivers.fakes import FakeBase
 from firmware_py.app.config import SimTransport, Tt1dConfig
 from firmware_py.app.wiring import Transport, build_loop
 from firmware_py.core.clock import Clock
+from firmware_py.core.ports import BearingSource
 from firmware_py.runtime.loop import FirmwareLoop
 from firmware_py.runtime.records import RunRecord
 from firmware_py.runtime.snapshot import ImageTap

@@ -27,10 +27,10 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel
 
-from drivers.base import DriverError
 from drivers.camera import CameraCapture
 from firmware_py.app.config import load_config
 from firmware_py.app.usage import UsageError
+from firmware_py.core.ports import DriverError
 from firmware_py.core.schema import ConfigError
 from firmware_py.vision.camera_model import CameraModel
 from firmware_py.vision.frontend import BadImageError, Frontend, VisionError

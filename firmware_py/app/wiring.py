@@ -34,13 +34,13 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.base import BaseDriver, BearingSource, DriverError
 from drivers.bearing_udp import BearingUdpSource
 from firmware_py.app.config import Tt1dConfig, resolved
 from firmware_py.core.clock import Clock, MonotonicClock, ScaledClock
 from firmware_py.core.control import HomingController
 from firmware_py.core.estimator import Estimator, MetricEstimator, OnlineEstimator
 from firmware_py.core.frames import BearingFrame
+from firmware_py.core.ports import BaseDriver, BearingSource, DriverError
 from firmware_py.core.schema import ConfigError
 from firmware_py.core.views import REFERENCE_FRAMES, average_frames
 from firmware_py.runtime.loop import FirmwareLoop

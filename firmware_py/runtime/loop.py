@@ -54,11 +54,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import BaseModel, Field
 
-from drivers.base import NOTIFY_SEVERITY_ERROR, BaseDriver, BaseFeedback, BearingSource
 from firmware_py.core.clock import Clock, TimeScale
 from firmware_py.core.control import Controller, ControlResult
 from firmware_py.core.estimator import Estimator
 from firmware_py.core.frames import BadFrameError, BearingFrame
+from firmware_py.core.ports import NOTIFY_SEVERITY_ERROR, BaseDriver, BaseFeedback, BearingSource
 from firmware_py.core.schema import STRICT
 from firmware_py.core.tensor import TensorEstimate
 from firmware_py.core.views import REFERENCE_FRAMES, average_frames, form_triplets

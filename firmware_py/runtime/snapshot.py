@@ -13,8 +13,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
-from drivers.base import CapturedFrame, FrameGrabber
 from firmware_py.core.frames import BearingFrame
+from firmware_py.core.ports import CapturedFrame, FrameGrabber
 from firmware_py.core.tensor import TensorEstimate
 
 if TYPE_CHECKING:  # the loop imports the record; the probe only reads its attributes

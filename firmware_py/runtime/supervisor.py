@@ -53,9 +53,9 @@ from typing import Literal
 
 from pydantic import BaseModel, Field
 
-from drivers.base import BaseFeedback
 from firmware_py.core.control import Controller, ControlResult
 from firmware_py.core.kinematics import clamp, slew, wheel_speeds
+from firmware_py.core.ports import BaseFeedback
 from firmware_py.core.robot import RobotConfig
 from firmware_py.core.schema import STRICT, SafePath
 from firmware_py.core.tensor import TensorEstimate

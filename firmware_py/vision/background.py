@@ -15,8 +15,8 @@ from __future__ import annotations
 import logging
 import threading
 
-from drivers.base import BearingSource
 from firmware_py.core.frames import BearingFrame
+from firmware_py.core.ports import BearingSource
 
 log = logging.getLogger("tt1d.vision")
 

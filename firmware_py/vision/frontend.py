@@ -22,7 +22,7 @@ The output is a `firmware_py.core.frames.BearingFrame` with ids = target keypoin
 tensor RANSAC does the final outlier rejection. A frame that cannot be used is an
 EMPTY frame with `FrontendResult.status` saying why: the loop then has no triplets and
 holds with zero command. `VisionBearingSource` wraps a frame grabber and a front end
-as a `drivers.base.BearingSource`.
+as a `firmware_py.core.ports.BearingSource`.
 """
 
 from __future__ import annotations
@@ -35,8 +35,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from drivers.base import BearingSource, DriverError, FrameGrabber
 from firmware_py.core.frames import BearingFrame
+from firmware_py.core.ports import BearingSource, DriverError, FrameGrabber
 from firmware_py.vision.camera_model import CameraModel
 from firmware_py.vision.config import FrontendConfig
 from firmware_py.vision.target_view import TargetView, TargetViewError

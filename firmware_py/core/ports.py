@@ -1,6 +1,7 @@
 """Small, typed interfaces between the firmware loop and the outside world.
 
-Two kinds of driver plug into the loop (`firmware_py.runtime.loop`):
+The ports of the firmware (here, in the core, so the runtime and vision need no driver
+layer): two kinds of driver plug into the loop (`firmware_py.runtime.loop`):
 
 * a `BearingSource` hands the loop the newest `BearingFrame` (bearings of
   identified scene features in the current view, with a capture time stamp);
@@ -10,7 +11,7 @@ Two kinds of driver plug into the loop (`firmware_py.runtime.loop`):
 
 Every method is non-blocking: the loop calls them once per cycle and must never
 wait on I/O. Transport details (CAN, MAVLink, UDP, camera) live in one module per
-transport beside this one.
+transport in `drivers/`.
 
 Optional capabilities are declared here with a default, so the loop never has to ask
 whether a driver has them: `BearingSource.status` / `BearingSource.reason` (None: the
