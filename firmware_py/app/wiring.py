@@ -43,7 +43,7 @@ from firmware_py.core.frames import BearingFrame
 from firmware_py.core.ports import BaseDriver, BearingSource, DriverError
 from firmware_py.core.schema import ConfigError
 from firmware_py.core.views import REFERENCE_FRAMES, average_frames
-from firmware_py.runtime.loop import FirmwareLoop
+from firmware_py.runtime.loop import CycleResult, FirmwareLoop
 from firmware_py.runtime.records import RunRecord
 from firmware_py.runtime.snapshot import ImageTap, LoopProbe
 from firmware_py.runtime.supervisor import Supervisor
@@ -171,7 +171,8 @@ def build_loop(cfg: Tt1dConfig, *, clock: Clock | None = None,
                target: BearingFrame | None = None,
                truth: Callable[[], tuple[float, float, float] | None] | None = None,
                images: ImageTap | None = None,
-               image_encoder: Callable[[np.ndarray], bytes] | None = None) -> Built:
+               image_encoder: Callable[[np.ndarray], bytes] | None = None,
+               observer: Callable[[CycleResult], None] | None = None) -> Built:
     """Everything of a run from a validated config: transport (built from the config
     unless given), controller, supervisor, estimator, run record
     (``<root_dir>/<date-time>-<record_name>/``; ``record`` None: as configured, or a
@@ -180,7 +181,8 @@ def build_loop(cfg: Tt1dConfig, *, clock: Clock | None = None,
     replace the transport's bearing source (closed) and target view: the rendered camera
     and the view taught from it (`tt1d hil --camera rendered`). The record's MCAP gets a
     `LoopProbe` of the loop: ``truth`` (the true pose for the record only, default the
-    transport's), ``images`` (the camera's `ImageTap`) with ``image_encoder`` (JPEG)."""
+    transport's), ``images`` (the camera's `ImageTap`) with ``image_encoder`` (JPEG).
+    ``observer`` sees every cycle's `CycleResult` (`FirmwareLoop`)."""
     clock = clock or make_clock(cfg)
     transport = transport or build_transport(cfg, clock)
     if source is not None:
@@ -208,7 +210,7 @@ def build_loop(cfg: Tt1dConfig, *, clock: Clock | None = None,
     loop = FirmwareLoop(config=cfg.loop, supervisor=supervisor, controller=controller,
                         driver=transport.driver, source=transport.source,
                         target=transport.target, clock=clock, estimator=estimator,
-                        record=rec, estops=estops)
+                        record=rec, estops=estops, observer=observer)
     if rec is not None:
         rec.attach(LoopProbe(loop, truth=truth or transport.truth, images=images),
                    landmarks=transport.landmarks, image_encoder=image_encoder)

@@ -218,12 +218,14 @@ class FirmwareLoop:
     """One homing run. Inject everything: config, supervisor, controller (a
     `firmware_py.core.control.Controller`), driver, bearing source, the taught target
     view, clock, estimator (a `firmware_py.core.estimator.Estimator`), an optional
-    `RunRecord` and e-stop inputs (callables returning None or a cause)."""
+    `RunRecord`, e-stop inputs (callables returning None or a cause) and an optional
+    ``observer`` called with every `CycleResult` (a simulation's trace; it only reads)."""
 
     def __init__(self, *, config: LoopConfig, supervisor: Supervisor, controller: Controller,
                  driver: BaseDriver, source: BearingSource, target: BearingFrame, clock: Clock,
                  estimator: Estimator, record: RunRecord | None = None,
-                 estops: Sequence[Callable[[], str | None]] = ()):
+                 estops: Sequence[Callable[[], str | None]] = (),
+                 observer: Callable[[CycleResult], None] | None = None):
         if not isinstance(target, BearingFrame):
             raise TypeError("target must be a firmware_py.core.frames.BearingFrame")
         if len(target) < config.min_triplets:
@@ -240,6 +242,7 @@ class FirmwareLoop:
         self.estimator = estimator
         self.record = record
         self.estops = list(estops)
+        self.observer = observer
         self.phases = PhaseMachine(self._on_transition)
         self.jitter = TimingStats()
         self.compute = TimingStats()
@@ -526,6 +529,8 @@ class FirmwareLoop:
                           estimate=self.estimate, output=output, verdict=verdict_action,
                           cause=cause)
         self._record(res)
+        if self.observer is not None:
+            self.observer(res)
         if now >= self._next_sample:
             self._sample_counters(now)
         return res
