@@ -1,5 +1,6 @@
 """The bundled data of tt1d: this directory, installed as the package ``firmware_py.data``
-(default configuration, field examples, CANSimple DBC, HIL scenarios, systemd unit).
+(default configuration, scale presets, field examples, CANSimple DBC, HIL scenarios,
+systemd unit).
 
 Read it through `data_file` (importlib.resources), never through a path relative to a
 source file: an installed wheel has no checkout around it.
@@ -35,3 +36,19 @@ def bundled_yaml(path, folder: str) -> Traversable | None:
     if Path(text).exists() or Path(text).name != text or text not in bundled_names(folder):
         return None
     return data_file(folder, f"{text}.yaml")
+
+
+#: The scale presets (``presets/<name>.yaml``): each a partial configuration (robot,
+#: controller gains, loop rate, the simulated scene) that a file, a campaign or a
+#: simulator starts from (`firmware_py.app.config.with_preset`).
+PRESET_NAMES = ("paper", "room")
+
+
+def preset(name: str) -> dict:
+    """The bundled scale preset ``name`` (one of `PRESET_NAMES`) as a fresh mapping."""
+    from firmware_py.core.schema import parse_yaml
+
+    if name not in PRESET_NAMES:
+        raise ValueError(f"unknown preset {name!r}; one of {', '.join(PRESET_NAMES)}")
+    source = f"<preset {name}>"
+    return parse_yaml(data_file("presets", f"{name}.yaml").read_text(encoding="utf-8"), source)

@@ -1,7 +1,10 @@
 # tt1d embedded default: the in-process simulator (transport kind "sim"), room scale
-# (start about 1.5 m from the target, like a Pioneer-class indoor run).
+# (start about 1.5 m from the target, like a Pioneer-class indoor run). The room preset
+# (presets/room.yaml: gains, limits, loop rate, scene) is its base; keys here add to it.
 # `tt1d run` without --config loads this file; `tt1d check-config FILE --print` shows
 # every key with its default. Units: m, s, rad/s, deg where named.
+
+preset: room                  # limits, controller gains, loop rate, scene
 
 robot:
   wheel_radius: 0.0825        # m
@@ -10,17 +13,6 @@ robot:
   left_wheel_direction: 1
   right_wheel_direction: 1
   max_wheel_speed: null       # motor rev/s (null: unlimited)
-  linear:
-    x: {max_velocity: 0.5, max_acceleration: 1.0}     # m/s, m/s^2
-  angular:
-    z: {max_velocity: 1.5, max_acceleration: 3.0}     # rad/s, rad/s^2
-
-controller:
-  strategy: aligned
-  tau: 12.0                   # s, duration of the position step (paper: 100 s at 10-20 m)
-  metric_normaliser: 1.5      # m, about the start distance
-  bootstrap_speed: 0.05       # m/s
-  bootstrap_max_duration: 40.0
 
 estimation:
   method: calibrated
@@ -28,7 +20,6 @@ estimation:
   min_inliers: 8
 
 loop:
-  rate_hz: 30.0
   max_frame_age: 0.5          # s
   min_triplets: 8
   spin_s: 0.002               # s busy-wait before each deadline (jitter vs CPU)
@@ -39,18 +30,13 @@ supervisor:
   estimate_timeout: 1.0       # s
   feedback_timeout: 0.5       # s
   arm_timeout: 10.0           # s
-  max_run_time: 300.0         # s
   max_hold_time: 30.0         # s
   hold_recovery_time: 0.5     # s
   estop_file: null
 
 transport:
-  kind: sim
-  initial_pose: [-0.55, -1.35, -35.0]    # x m, z m, phi deg
+  kind: sim                   # the preset's start pose, scene, sensor and frame rate
   seed: 0
-  world: {landmarks: 100, min_radius: 1.5, max_radius: 6.0, clearance: 0.3}
-  sensor: {noise_deg: 0.1, outlier_ratio: 0.1, dropout_ratio: 0.0}
-  frame_rate_hz: 30.0
   frame_latency: 0.0
   tensor: bearings
 

@@ -3,6 +3,8 @@
 #     tt1d check-config field-can.yaml && tt1d run --config field-can.yaml
 # Every key not given here keeps its default (`tt1d check-config FILE --print`).
 
+preset: room          # gains, limits, loop rate of presets/room.yaml; keys below win
+
 robot:
   wheel_radius: 0.0825          # m (Pioneer 3-AT class wheel)
   wheel_separation: 0.38        # m, track width
@@ -18,7 +20,6 @@ robot:
 controller:
   strategy: aligned
   tau: 15.0                     # s; scale with the start distance (paper: 100 s at 10-20 m)
-  metric_normaliser: 1.5        # m, about the start distance
   phi1_mode: estimated          # the true initial heading is unknown on a real robot
 
 estimation:
@@ -26,7 +27,6 @@ estimation:
   min_inliers: 8
 
 loop:
-  rate_hz: 30.0
   max_frame_age: 0.3            # s: frames older than this -> hold
   realtime_priority: 50         # SCHED_FIFO (needs CAP_SYS_NICE; see tt1d.service)
 

@@ -3,6 +3,8 @@
 #     tt1d check-config field-mavlink.yaml && tt1d run --config field-mavlink.yaml
 # Every key not given here keeps its default (`tt1d check-config FILE --print`).
 
+preset: room          # gains, limits, loop rate of presets/room.yaml; keys below win
+
 robot:
   # ArduPilot does the wheel mixing; geometry here only feeds max_wheel_speed (unused)
   wheel_radius: 0.06
@@ -15,11 +17,9 @@ robot:
 controller:
   strategy: aligned
   tau: 15.0
-  metric_normaliser: 1.5
   phi1_mode: estimated
 
 loop:
-  rate_hz: 30.0
   max_frame_age: 0.3
 
 supervisor:

@@ -3,7 +3,9 @@
 # `tt1d hil` fills in at start-up: transport.can.port (the node's ephemeral port; or the
 # kernel channel), transport.bearing_udp.port, transport.seed, loop.time_scale and
 # target.view_file (the view the simulator measures at the origin: the teach step).
-# Room scale (start about 1.5 m from the target, Pioneer-class base), like default.yaml.
+# Room scale (start about 1.5 m from the target, Pioneer-class base): the room preset.
+
+preset: room          # gains, limits, loop rate of presets/room.yaml; keys below win
 
 robot:
   wheel_radius: 0.0825        # m
@@ -12,17 +14,9 @@ robot:
   left_wheel_direction: -1    # mirrored mounting (the node uses the same robot section)
   right_wheel_direction: 1
   max_wheel_speed: 5.0        # motor rev/s
-  linear:
-    x: {max_velocity: 0.5, max_acceleration: 1.0}     # m/s, m/s^2
-  angular:
-    z: {max_velocity: 1.5, max_acceleration: 3.0}     # rad/s, rad/s^2
 
 controller:
   strategy: aligned
-  tau: 12.0                   # s, duration of the position step
-  metric_normaliser: 1.5      # m, about the start distance
-  bootstrap_speed: 0.05       # m/s
-  bootstrap_max_duration: 40.0
   phi1_mode: estimated        # the true initial heading stays in the simulator
 
 estimation:
@@ -31,7 +25,6 @@ estimation:
   min_inliers: 8
 
 loop:
-  rate_hz: 30.0
   max_frame_age: 0.5          # s
   min_triplets: 8
   spin_s: 0.0                 # s: no busy-wait (the simulator shares the cores)

@@ -3,23 +3,17 @@
 # `tt1d hil` fills in at start-up: transport.mavlink.connection (udpin on a free port;
 # the vehicle sends there with udpout), transport.bearing_udp.port, transport.seed,
 # loop.time_scale and target.view_file (the view the vehicle measures at the origin).
-# Room scale (start about 1.5 m from the target), like default.yaml.
+# Room scale (start about 1.5 m from the target): the room preset.
+
+preset: room          # gains, limits, loop rate of presets/room.yaml; keys below win
 
 robot:
   # ArduPilot does the wheel mixing; the geometry only feeds max_wheel_speed (unused)
   wheel_radius: 0.0825
   wheel_separation: 0.38
-  linear:
-    x: {max_velocity: 0.5, max_acceleration: 1.0}     # m/s, m/s^2
-  angular:
-    z: {max_velocity: 1.5, max_acceleration: 3.0}     # rad/s, rad/s^2
 
 controller:
   strategy: aligned
-  tau: 12.0
-  metric_normaliser: 1.5
-  bootstrap_speed: 0.05
-  bootstrap_max_duration: 40.0
   phi1_mode: estimated
 
 estimation:
@@ -28,7 +22,6 @@ estimation:
   min_inliers: 8
 
 loop:
-  rate_hz: 30.0
   max_frame_age: 0.5
   min_triplets: 8
   spin_s: 0.0

@@ -5,8 +5,8 @@
   `arm` unless ``clear_error_on_arm`` is False),
   ``feedback_lost`` stops its messages (``last_rx`` freezes), ``fail_on`` makes a method
   raise. With a ``plant`` (anything with ``step(v, w, dt)``, e.g. `hil_sim.plant.Unicycle`)
-  it integrates the commanded velocity between polls (zero-order hold), which makes it
-  the base of the in-process simulator.
+  it integrates the commanded velocity between polls (zero-order hold; `advance`), which
+  makes it the base of the in-process simulator.
 * `QueueBearingSource`: frames pushed by a test (or another thread) come out of `poll`,
   newest first, older ones dropped, like a real asynchronous source.
 * `SensorBearingSource`: frames measured by a sensor (``measure(pose, stamp)``, e.g.
@@ -71,11 +71,19 @@ class FakeBase(BaseDriver):
         self.commands.append((float(now), v, w))
         self._v, self._w = v, w
 
+    def advance(self, now: float):
+        """Move the plant (if any) to loop time ``now`` (s) under the command in force
+        (zero-order hold) and return its pose; idempotent for one ``now``, so a sensor
+        can measure the pose of the instant it stamps a frame with."""
+        if self._last_t is None or now > self._last_t:
+            if self.plant is not None and self._last_t is not None:
+                self.plant.step(self._v, self._w, now - self._last_t)
+            self._last_t = float(now)
+        return None if self.plant is None else self.plant.pose
+
     def poll(self, now: float) -> BaseFeedback:
         self._maybe_fail("poll")
-        if self.plant is not None and self._last_t is not None and now > self._last_t:
-            self.plant.step(self._v, self._w, now - self._last_t)
-        self._last_t = float(now)
+        self.advance(now)
         if self._arm_calls >= self.arm_polls and self.opened and self.error is None:
             self._armed = True
         if not self.feedback_lost:
@@ -95,7 +103,9 @@ class FakeBase(BaseDriver):
 
 class SensorBearingSource(BearingSource):
     """Frames of ``sensor.measure(pose(), stamp)`` at ``rate_hz`` on ``clock``; a frame is
-    stamped with the time it was taken and handed out ``latency`` s later."""
+    stamped with the time it was taken and handed out ``latency`` s later. Frames are due
+    on the grid ``t0 + n / rate_hz`` (t0: the first poll), so a loop polling at the same
+    rate gets one every cycle (a due time within 1 ns counts as reached)."""
 
     def __init__(self, sensor, pose: Callable[[], tuple[float, float, float]], clock,
                  rate_hz: float = 30.0, latency: float = 0.0):
@@ -108,19 +118,20 @@ class SensorBearingSource(BearingSource):
         self.clock = clock
         self.period = 1.0 / rate_hz
         self.latency = float(latency)
-        self._next: float | None = None
+        self._t0: float | None = None
+        self._n = 0                                  # frames due so far
         self._pending: BearingFrame | None = None
 
     def poll(self) -> BearingFrame | None:
         now = self.clock.now()
-        if self._next is None:
-            self._next = now
+        if self._t0 is None:
+            self._t0 = now
         out = None
-        if self._pending is not None and now >= self._pending.stamp + self.latency:
+        if self._pending is not None and now >= self._pending.stamp + self.latency - 1e-9:
             out, self._pending = self._pending, None
-        if now >= self._next:
+        if now >= self._t0 + self._n * self.period - 1e-9:
             frame = self.sensor.measure(self.pose(), stamp=now)
-            self._next += self.period * max(1, math.floor((now - self._next) / self.period) + 1)
+            self._n = math.floor((now - self._t0) / self.period + 1e-6) + 1
             if self.latency == 0.0:
                 out = frame
             else:

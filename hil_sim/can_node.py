@@ -51,13 +51,14 @@ from drivers.bearing_udp import BearingUdpSender
 from drivers.config import CanTransportConfig
 from drivers.odrive_can import make_bus
 from firmware_py.core.clock import MAX_TIME_SCALE, ScaledClock, TimeScale
+from firmware_py.core.config import REFERENCE_FRAMES
 from firmware_py.core.kinematics import body_velocity
 from firmware_py.core.robot import RobotConfig
 from firmware_py.core.schema import STRICT, ConfigError, read_yaml
-from firmware_py.core.views import REFERENCE_FRAMES, average_frames
+from firmware_py.core.views import average_frames
 from firmware_py.vision.target_view import save_target_view
 from hil_sim.cli_args import count, key_file, loopback_address, parse_pose, positive
-from hil_sim.config import PlantConfig, SensorConfig, WorldConfig
+from hil_sim.config import ROOM_SCENE, PlantConfig, SensorConfig, WorldConfig
 from hil_sim.events import emit, truth_fields
 from hil_sim.handoff import Orphan, run_simulator
 from hil_sim.handoff import add_arguments as add_harness_arguments
@@ -110,8 +111,7 @@ class NodeFileConfig(BaseModel):
     robot: RobotConfig = RobotConfig()
     node: CanNodeConfig = CanNodeConfig()
     plant: PlantConfig = PlantConfig()
-    world: WorldConfig = WorldConfig(landmarks=60, min_radius=1.5, max_radius=6.0,
-                                     clearance=0.3)
+    world: WorldConfig = ROOM_SCENE
     sensor: SensorConfig = SensorConfig()
 
 

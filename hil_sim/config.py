@@ -16,6 +16,7 @@ from typing import Annotated
 from pydantic import AfterValidator, BaseModel, Field, model_validator
 
 from firmware_py.core.schema import STRICT
+from firmware_py.data import preset
 
 #: A start position nearer the target than this (m) is the target itself.
 START_CLEARANCE_M = 1e-3
@@ -58,12 +59,17 @@ class WorldConfig(BaseModel):
         return self
 
 
-#: The paper's scene scale (section V, poses 10-19 m from the target).
-PAPER_SCENE = WorldConfig(landmarks=100, min_radius=10.0, max_radius=30.0, clearance=1.0)
+def _preset_scene(name: str) -> WorldConfig:
+    return WorldConfig.model_validate(preset(name)["transport"]["world"])
 
 
-#: A room, the scale of the later real-robot experiment (start ~1.5 m from the target).
-ROOM_SCENE = WorldConfig(landmarks=100, min_radius=1.5, max_radius=6.0, clearance=0.3)
+#: The paper's scene scale (section V, poses 10-19 m from the target): preset "paper".
+PAPER_SCENE = _preset_scene("paper")
+
+
+#: A room, the scale of the later real-robot experiment (start ~1.5 m from the target):
+#: preset "room".
+ROOM_SCENE = _preset_scene("room")
 
 
 class SensorConfig(BaseModel):

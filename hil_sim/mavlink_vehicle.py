@@ -57,7 +57,8 @@ from drivers.mavlink_protocol import (
 )
 from drivers.mavlink_tlog import TlogWriter
 from firmware_py.core.clock import MAX_TIME_SCALE, ScaledClock, check_time_scale
-from firmware_py.core.views import REFERENCE_FRAMES, average_frames
+from firmware_py.core.config import REFERENCE_FRAMES
+from firmware_py.core.views import average_frames
 from firmware_py.vision.target_view import save_target_view
 from hil_sim.cli_args import (
     count,

@@ -44,7 +44,7 @@ def test_reading_a_configuration_loads_only_section_schemas():
     assert _loaded(mods, ("hil_sim",)) == ["hil_sim", "hil_sim.config"]
     assert _loaded(mods, ("drivers",)) == ["drivers", "drivers.config"]
     assert _loaded(mods, ("firmware_py.vision",)) == [
-        "firmware_py.vision", "firmware_py.vision.camera_model", "firmware_py.vision.config"]
+        "firmware_py.vision", "firmware_py.vision.config"]
 
 
 def test_tt1d_run_loads_no_renderer_opencv_matplotlib_or_other_command():

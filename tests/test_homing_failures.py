@@ -1,6 +1,7 @@
 """The failure classes of the campaigns (issue 14), each pinned to the start pose and seed
 that showed it, run exactly as the campaign runs it (`execute.run_offline` with the bundled
-spec's settings: bit for bit the campaign's run). Before the fixes:
+spec's settings: bit for bit the campaign's run, the firmware loop on the simulator).
+Before the fixes:
 
 * paper-catchment, (20.731, -9.439, -34.42 deg) seed 0: the baseline test never passed,
   the bootstrap stopped after 40 s and the run sat out its 250 s 22 m away;
@@ -23,11 +24,11 @@ import time
 import numpy as np
 import pytest
 
-from firmware_py.app.campaign.execute import run_offline
+from firmware_py.app.campaign.execute import run_config, run_offline
 from firmware_py.app.campaign.spec import load_spec
+from firmware_py.app.closed_loop import SimulationConfig, simulate
 from firmware_py.core.control import ControllerConfig, HomingController
 from firmware_py.core.tensor import TensorEstimate, metric_tensor
-from hil_sim.offline import SimulationConfig, run
 
 STALL = (20.731, -9.439, -34.42)
 POSITION_TIMEOUT = (21.623, 5.363, -28.34)
@@ -47,19 +48,28 @@ LATERAL_END = (-3.208, -13.813, -24.41)
 FAR_RADIAL = [(24.109, 5.142, 162.81), (-23.234, -9.192, -175.19)]
 #: the reference views of those campaigns: one frame each (docs/estimation.md,
 #: "Reference views from several frames")
-ONE_FRAME = {"reference_frames": 1}
+ONE_FRAME = 1
 
 
-def campaign_run(name, pose, seed=0, simulation=None, **controller):
-    """The run of campaign ``name`` from pose (x m, z m, phi deg), controller keys over
-    the spec's (and `simulation` keys over its simulation's); returns its result row."""
+def campaign_settings(name, pose, seed=0, reference_frames=None, **controller):
+    """(settings, run axes) of campaign ``name``'s run from pose (x m, z m, phi deg),
+    controller keys over the spec's, ``reference_frames`` over its reference frames."""
     spec = load_spec(name)
     settings = spec.settings()
-    settings["controller"] = {**settings["controller"], **controller}
-    settings["simulation"] = {**settings["simulation"], **(simulation or {})}
+    config = settings["config"]
+    config["controller"] = {**config["controller"], **controller}
+    if reference_frames is not None:
+        config["loop"]["initial_frames"] = reference_frames
+        config["transport"]["target_frames"] = reference_frames
     p = {"x0": pose[0], "z0": pose[1], "phi0_deg": pose[2], "noise_deg": spec.noise_deg[0],
          "outlier_ratio": spec.outlier_ratio[0], "landmarks": spec.landmarks[0],
          "dropout_ratio": 0.0, "seed": seed}
+    return settings, p
+
+
+def campaign_run(name, pose, seed=0, reference_frames=None, **controller):
+    """The result row of `campaign_settings`' run."""
+    settings, p = campaign_settings(name, pose, seed, reference_frames, **controller)
     return run_offline(settings, p, time.monotonic)
 
 
@@ -70,7 +80,7 @@ def test_a_bootstrap_that_never_trusts_its_estimate_faults_within_its_bounds(pos
     40 s with its reason, and never further from the target than it started plus the
     bootstrap's distance bound. (With 10 frames per reference view two of the three
     starts pass the baseline test even at 0.1 m/s.)"""
-    row = campaign_run("paper-catchment", pose, simulation=ONE_FRAME, **OLD_BOOTSTRAP)
+    row = campaign_run("paper-catchment", pose, reference_frames=ONE_FRAME, **OLD_BOOTSTRAP)
     max_s, max_m = ControllerConfig(**OLD_BOOTSTRAP).phase_bounds()["bootstrap"]
     assert not row["success"] and not row["done"] and row["final_phase"] == "bootstrap"
     assert row["failure"].startswith("bootstrap: no trustworthy estimate after 40.0 s / "
@@ -85,10 +95,10 @@ def test_far_radial_starts_home_with_the_dogleg(pose):
     """One frame per reference view and the seed they faulted with: a 40 s straight
     bootstrap faults; today's (a 90 deg dogleg after 28 s, at most 90 s) homes within
     2 cm and 0.3 deg."""
-    old = campaign_run("paper-catchment", pose, simulation=ONE_FRAME,
+    old = campaign_run("paper-catchment", pose, reference_frames=ONE_FRAME,
                        bootstrap_dogleg_after=None, bootstrap_max_duration=40.0)
     assert old["failure"].startswith("bootstrap: no trustworthy estimate after 40.0 s")
-    row = campaign_run("paper-catchment", pose, simulation=ONE_FRAME)
+    row = campaign_run("paper-catchment", pose, reference_frames=ONE_FRAME)
     assert row["done"] and row["failure"] is None, row["failure"]
     assert row["position_error_m"] <= 0.02 and row["heading_error_deg"] <= 0.3
 
@@ -123,14 +133,17 @@ def test_room_starts_beyond_2_5_m_home_instead_of_ending_short():
     short = campaign_run("room-catchment", ROOM_SHORT, position_overtime=0.0)
     assert short["failure"].startswith("done: position error") and \
         short["position_error_m"] > 0.15
-    spec = load_spec("room-catchment")
-    cfg = spec.controller.model_copy(update={"phi1_mode": "known"})
-    exact = SimulationConfig(tensor="metric", rate_hz=10.0, duration_s=80.0)
-    c1 = (ROOM_SHORT[0], ROOM_SHORT[1], math.radians(ROOM_SHORT[2]))
-    ended_at_tau = run(c1, cfg.model_copy(update={"position_overtime": 0.0}), exact,
-                       record=False)
+    exact = SimulationConfig(duration_s=80.0)
+
+    def metric_run(**controller):
+        settings, p = campaign_settings("room-catchment", ROOM_SHORT, phi1_mode="known",
+                                        **controller)
+        settings["config"]["transport"]["tensor"] = "metric"
+        return simulate(run_config(settings, p), exact)
+
+    ended_at_tau = metric_run(position_overtime=0.0)
     assert ended_at_tau.done and ended_at_tau.position_error_m > 0.15
-    homed = run(c1, cfg, exact, record=False)
+    homed = metric_run()
     assert homed.done and homed.position_error_m < 0.005
 
 

@@ -1,6 +1,6 @@
-"""Issue 3 acceptance through the offline simulator (sized to stay well under 60 s; the
-full sweeps, with the bearings distribution at 0.2 and 0.5 deg, are in bench/simulate.py
---acceptance).
+"""Issue 3 acceptance through the firmware loop on the simulator (`closed_loop.simulate`,
+the paper preset: the paper's robot; sized to stay well under 60 s; the full sweeps, with
+the bearings distribution at 0.2 and 0.5 deg, are in bench/simulate.py --acceptance).
 
 * paper strategy, metric tensor, the paper's four poses x phi1 {known, zero}:
   |x|, |z| <= 2 cm and |phi| <= 0.5 deg;
@@ -14,12 +14,19 @@ import math
 
 import pytest
 
-from firmware_py.core.control import ControllerConfig
-from hil_sim.offline import PAPER_POSES, SimulationConfig, run, spread_poses
+from firmware_py.app.closed_loop import SimulationConfig, simulate
+from firmware_py.app.config import validate_config
+from hil_sim.offline import PAPER_POSES, spread_poses
 
 
-def rad(p):
-    return (p[0], p[1], math.radians(p[2]))
+def run(pose_deg, tensor, rate_hz, seed=0, **controller):
+    """One run of the paper preset from ``pose_deg`` (x m, z m, phi deg)."""
+    cfg = validate_config({
+        "preset": "paper", "controller": controller, "loop": {"rate_hz": rate_hz},
+        "transport": {"kind": "sim", "initial_pose": list(pose_deg), "tensor": tensor,
+                      "frame_rate_hz": rate_hz, "seed": seed},
+        "logging": {"record": False}})
+    return simulate(cfg, SimulationConfig())
 
 
 def final_errors(r):
@@ -30,8 +37,7 @@ def final_errors(r):
 @pytest.mark.parametrize("phi1", ["known", "zero"])
 @pytest.mark.parametrize("pose", PAPER_POSES)
 def test_paper_strategy_metric_reproduces_table_one(pose, phi1):
-    r = run(rad(pose), ControllerConfig(strategy="paper", phi1_mode=phi1),
-            SimulationConfig(tensor="metric"), record=False)
+    r = run(pose, "metric", 100.0, strategy="paper", phi1_mode=phi1)
     ex, ez, ephi = final_errors(r)
     assert r.done
     assert ex <= 0.02 and ez <= 0.02 and ephi <= 0.5, (ex, ez, ephi)
@@ -40,7 +46,7 @@ def test_paper_strategy_metric_reproduces_table_one(pose, phi1):
 
 @pytest.mark.parametrize("pose", list(PAPER_POSES) + spread_poses(20))
 def test_aligned_strategy_metric_any_pose(pose):
-    r = run(rad(pose), ControllerConfig(), SimulationConfig(tensor="metric"), record=False)
+    r = run(pose, "metric", 100.0)
     ex, ez, ephi = final_errors(r)
     assert r.done
     assert ex <= 0.005 and ez <= 0.005 and ephi <= 0.1, (ex, ez, ephi)
@@ -48,8 +54,7 @@ def test_aligned_strategy_metric_any_pose(pose):
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_aligned_strategy_bearings_subset(seed):
-    r = run(rad(PAPER_POSES[1]), ControllerConfig(),
-            SimulationConfig(tensor="bearings", rate_hz=20.0), seed=seed, record=False)
+    r = run(PAPER_POSES[1], "bearings", 20.0, seed=seed)
     ex, ez, ephi = final_errors(r)
     assert r.done
     assert math.hypot(ex, ez) <= 0.10 and ephi <= 1.0, (ex, ez, ephi)

@@ -1,12 +1,16 @@
 """`tt1d simulate` and `tt1d paper-table` through their main path (firmware_py.app.cli.main),
-headless: JSON output, plots, configuration files, and bad input (exit code 2)."""
+headless: JSON output, plots, configuration files (the whole file acts: robot limits,
+supervisor, loop), and bad input (exit code 2)."""
 
+import csv
 import json
 import math
 
 import pytest
+import yaml
 
 from firmware_py.app.cli import main
+from firmware_py.data import data_file
 
 QUICK = ["--initial=0,-3,0", "--rate", "20"]
 
@@ -18,7 +22,7 @@ def run_cli(capsys, argv):
 
 
 def test_simulate_json_metric(capsys):
-    code, out, _ = run_cli(capsys, ["simulate", *QUICK, "--json"])
+    code, out, _ = run_cli(capsys, ["simulate", *QUICK, "--tensor", "metric", "--json"])
     d = json.loads(out)
     assert set(d["final"]) == {"x", "z", "phi_deg"}
     for key in ("switch_time", "success", "chattering", "phase_durations", "done"):
@@ -58,8 +62,9 @@ def test_simulate_plots(tmp_path, capsys):
 
 def test_simulate_config_file(tmp_path, capsys):
     cfg = tmp_path / "sim.yaml"
-    cfg.write_text("controller:\n  strategy: paper\n  phi1_mode: zero\n"
-                   "simulation:\n  rate_hz: 25\n  duration_s: 5\n")
+    cfg.write_text("preset: paper\ncontroller:\n  strategy: paper\n  phi1_mode: zero\n"
+                   "loop:\n  rate_hz: 25\ntransport:\n  kind: sim\n  frame_rate_hz: 25\n"
+                   "simulation:\n  duration_s: 5\n")
     code, out, _ = run_cli(capsys, ["simulate", "--initial=0,-10,0", "--config", str(cfg),
                                     "--json"])
     d = json.loads(out)
@@ -73,7 +78,10 @@ def test_simulate_config_file(tmp_path, capsys):
 
 @pytest.mark.parametrize("text,needle", [
     ("controller:\n  stratgy: paper\n", "controller"),          # unknown key
-    ("simulation:\n  rate_hz: -3\n", "simulation"),             # out of range
+    ("simulation:\n  duration_s: -3\n", "simulation"),          # out of range
+    ("simulation:\n  rate_hz: 20\n", "simulation"),             # the loop's key now
+    ("transport:\n  kind: can\n", "transport.kind"),           # not the simulator
+    ("preset: office\n", "preset"),
     ("simulation: 5\n", "mapping"),
     ("- a\n- b\n", "mapping"),
     ("a: [1, 2\n", "YAML"),
@@ -91,6 +99,57 @@ def test_simulate_accepts_the_application_config(capsys):
     code, out, _ = run_cli(capsys, ["simulate", *QUICK, "--config", "config/default.yaml",
                                     "--duration", "2", "--json"])
     assert json.loads(out)["duration_s"] <= 2.1 and code == 1
+
+
+def _limited_default(tmp_path, **linear_x) -> str:
+    """The embedded default with robot.linear.x changed, as a file."""
+    data = yaml.safe_load(data_file("default.yaml").read_text(encoding="utf-8"))
+    data["robot"]["linear"] = {"x": linear_x}
+    path = tmp_path / "limited.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return str(path)
+
+
+def _recorded_speeds(root) -> tuple[float, float]:
+    """Largest |v| sent and largest |v| of the base's feedback in the run record, m/s."""
+    (telemetry,) = root.glob("*/telemetry.csv")
+    rows = list(csv.DictReader(telemetry.open()))
+    def peak(key):
+        return max(abs(float(r[key])) for r in rows if r.get(key) not in (None, "", "nan"))
+    return peak("v"), peak("fb_v")
+
+
+def test_simulate_runs_the_whole_file_the_robot_limit_acts(tmp_path, capsys):
+    """The issue's acceptance: the embedded default with robot.linear.x.max_velocity 0.03
+    never drives faster than 0.03 m/s in its run record, and still homes."""
+    root = tmp_path / "runs"
+    code, out, _ = run_cli(capsys, ["simulate", "--config",
+                                    _limited_default(tmp_path, max_velocity=0.03),
+                                    "--record", str(root), "--json"])
+    d = json.loads(out.splitlines()[0])
+    sent, moved = _recorded_speeds(root)
+    assert sent <= 0.03 + 1e-12 and moved <= 0.03 + 1e-12
+    assert d["max_speed"] <= 0.03 + 1e-12
+    assert code == 0 and d["done"] and d["success"]
+
+
+def test_the_default_run_is_faster_than_the_limit_of_the_acceptance_test(tmp_path, capsys):
+    root = tmp_path / "runs"
+    code, out, _ = run_cli(capsys, ["simulate", "--config", "config/default.yaml",
+                                    "--record", str(root), "--json"])
+    sent, _ = _recorded_speeds(root)
+    assert code == 0 and sent >= 0.15
+
+
+def test_simulate_holds_on_the_supervisor_limits_of_the_file(tmp_path, capsys):
+    """A supervisor section acts too: a run time limit shorter than the run faults."""
+    data = yaml.safe_load(data_file("default.yaml").read_text(encoding="utf-8"))
+    data["supervisor"]["max_run_time"] = 3.0
+    path = tmp_path / "short.yaml"
+    path.write_text(yaml.safe_dump(data))
+    code, out, _ = run_cli(capsys, ["simulate", "--config", str(path), "--json"])
+    d = json.loads(out)
+    assert code == 1 and d["result"] == "fault" and "max run time" in d["fault"]
 
 
 def test_simulate_missing_config_exits_2(tmp_path, capsys):

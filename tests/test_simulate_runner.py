@@ -1,118 +1,113 @@
-"""The closed-loop runner's mechanics, with scripted controllers (no control law involved):
-it feeds the right tensor, applies the command through the exact plant, stops when done,
-and is reproducible from its seed."""
+"""The simulated closed loop's mechanics (`firmware_py.app.closed_loop`): the firmware loop
+on the sim transport, on virtual time. It feeds the estimator the right views, moves the
+plant exactly by the command the supervisor let through, ends on done, fault or the
+duration, judges success against the true pose, and is reproducible from its seed."""
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
 
+from firmware_py.app.closed_loop import SimulationConfig, sign_changes_per_second, simulate
+from firmware_py.app.config import validate_config
+from firmware_py.core.schema import ConfigError
 from firmware_py.core.tensor import metric_tensor, normalize
 from hil_sim.cli_args import parse_pose
-from hil_sim.offline import SimulationConfig, run, sign_changes_per_second, spread_poses
+from hil_sim.offline import spread_poses
 from hil_sim.plant import arc_step
 
 
-@dataclass
-class Out:
-    v: float
-    w: float
-    phase: str
-    done: bool
-    valid: bool
-    diagnostics: dict = field(default_factory=dict)
-    law: str = "none"
-    fault: str = ""
+def config(pose=(1.0, -5.0, 10.0), **transport):
+    """The paper preset from ``pose`` (x m, z m, phi deg), transport keys over it."""
+    return validate_config({"preset": "paper", "logging": {"record": False},
+                            "transport": {"kind": "sim", "initial_pose": list(pose),
+                                          **transport}})
 
 
-class Scripted:
-    """Drives (v, w) open loop until t_end and keeps every estimate it was handed."""
-
-    def __init__(self, v=0.2, w=0.05, t_end=3.0, bounded_after=None, out_v=None):
-        self.v, self.w, self.t_end = v, w, t_end
-        self.bounded_after = bounded_after
-        self.out_v = out_v
-        self.seen = []
-
-    def step(self, t, est):
-        self.seen.append((t, est))
-        bounded = self.bounded_after is not None and t >= self.bounded_after
-        law = "bounded" if bounded else "decoupling"
-        v = self.v if self.out_v is None else self.out_v(t)
-        return Out(v, self.w, "position" if t < 2 else "orientation", t >= self.t_end,
-                   est is not None and est.trustworthy, {"law": law, "y1": t})
-
-
-def test_metric_mode_feeds_eq3_and_integrates_exactly():
-    c1 = (1.0, -5.0, 0.2)
-    ctl = Scripted(bounded_after=1.0)
-    r = run(c1, controller=ctl, config=SimulationConfig(rate_hz=10.0))
-    assert r.done and r.duration_s == pytest.approx(3.0)
-    # 30 steps of the same (v, w): the exact flow, whatever the step
-    np.testing.assert_allclose(r.final, arc_step(c1, 0.2, 0.05, 3.0), atol=1e-12)
-    t, est = ctl.seen[7]
-    pose = r.trace.pose[7]
-    T = metric_tensor(c1, pose)
-    np.testing.assert_allclose(est.tensor, T / np.linalg.norm(T))
-    assert est.sign_known and t == pytest.approx(0.7)
-    assert r.switch_time == pytest.approx(1.0)
-    assert r.phase_durations["position"] == pytest.approx(2.0)
-    assert r.phase_durations["orientation"] == pytest.approx(1.0)
-    np.testing.assert_allclose(r.trace.diagnostics["y1"], r.trace.t)
-    tn = r.trace.normalised("true")
-    np.testing.assert_allclose(tn[7], normalize(metric_tensor(c1, pose)))
+def test_metric_mode_feeds_eq3_and_the_plant_moves_exactly_by_the_sent_command():
+    cfg = config(tensor="metric")
+    r = simulate(cfg, SimulationConfig(duration_s=6.0), trace=True)
+    tr = r.trace
+    c1 = (1.0, -5.0, math.radians(10.0))
+    moving = [k for k in range(1, tr.t.size) if tr.phase[k] not in ("idle", "arming")]
+    assert len(moving) > 50
+    for k in moving[:60]:
+        # the pose of cycle k is the exact flow of the command sent at cycle k-1
+        np.testing.assert_allclose(tr.pose[k], arc_step(tr.pose[k - 1], tr.v[k - 1],
+                                                        tr.w[k - 1], tr.t[k] - tr.t[k - 1]),
+                                   atol=1e-12)
+        est = tr.tensor_est[k]
+        true = metric_tensor(c1, tr.pose[k])
+        if np.all(np.isfinite(est)):
+            np.testing.assert_allclose(np.abs(est), np.abs(true) / np.linalg.norm(true),
+                                       atol=1e-12)
+    tn = tr.normalised("true")
+    np.testing.assert_allclose(tn[moving[5]], normalize(metric_tensor(c1, tr.pose[moving[5]])))
 
 
-def test_not_done_runs_until_duration_and_fails():
-    r = run((0.0, -4.0, 0.0), controller=Scripted(t_end=1e9),
-            config=SimulationConfig(rate_hz=20.0, duration_s=2.0))
-    assert not r.done and not r.success
-    assert r.duration_s == pytest.approx(2.05)   # 41 cycles of 0.05 s (t = 0 .. 2.0)
-    assert r.switch_time is None
+def test_not_done_runs_until_the_duration_and_fails():
+    r = simulate(config(pose=(0.0, -10.0, 0.0)), SimulationConfig(duration_s=2.0))
+    assert r.result == "stopped" and not r.done and not r.success
+    assert r.duration_s == pytest.approx(2.0, abs=1.0 / 20.0 + 1e-9)   # 20 Hz cycles
+    assert r.switch_time is None and r.stop_cause == ""
 
 
-def test_success_needs_done_and_tolerance():
-    # drive exactly to the target: 4 m straight ahead at 1 m/s
-    ok = run((0.0, -4.0, 0.0), controller=Scripted(v=1.0, w=0.0, t_end=3.995),
-             config=SimulationConfig(rate_hz=100.0))
-    assert ok.done and ok.success and ok.position_error_m < 1e-9
-    short = run((0.0, -4.0, 0.0), controller=Scripted(v=1.0, w=0.0, t_end=3.5),
-                config=SimulationConfig(rate_hz=100.0))
-    assert short.done and not short.success
+def test_success_needs_done_and_the_tolerance():
+    cfg = config(pose=(0.0, -3.0, 0.0), tensor="metric")
+    ok = simulate(cfg, SimulationConfig(duration_s=250.0))
+    assert ok.done and ok.success and ok.position_error_m < 0.01
+    tight = simulate(cfg, SimulationConfig(duration_s=250.0, success_position_m=1e-9))
+    assert tight.done and not tight.success
+    assert tight.final == ok.final                    # the same run, judged differently
 
 
-def test_non_finite_command_is_applied_as_zero():
-    r = run((0.0, -4.0, 0.0), controller=Scripted(out_v=lambda t: math.nan, t_end=1.0))
-    assert r.final == (0.0, -4.0, 0.0)
-
-
-def test_bearings_mode_is_seeded_and_reports_estimates():
-    cfg = SimulationConfig(tensor="bearings", rate_hz=10.0)
-    a = run((-2.0, -8.0, 0.3), controller=Scripted(t_end=2.0), config=cfg, seed=4)
-    b = run((-2.0, -8.0, 0.3), controller=Scripted(t_end=2.0), config=cfg, seed=4)
-    c = run((-2.0, -8.0, 0.3), controller=Scripted(t_end=2.0), config=cfg, seed=5)
+def test_bearings_mode_is_seeded():
+    a = simulate(config(pose=(-2.0, -8.0, 17.0), seed=4), SimulationConfig(duration_s=3.0),
+                 trace=True)
+    b = simulate(config(pose=(-2.0, -8.0, 17.0), seed=4), SimulationConfig(duration_s=3.0),
+                 trace=True)
+    c = simulate(config(pose=(-2.0, -8.0, 17.0), seed=5), SimulationConfig(duration_s=3.0),
+                 trace=True)
     np.testing.assert_array_equal(a.trace.tensor_est, b.trace.tensor_est)
-    assert not np.array_equal(a.trace.tensor_est[5:], c.trace.tensor_est[5:])
-    assert np.all(a.trace.n_triplets == 100)
-    # with 20 % wrong triplets, RANSAC keeps about 80 % once there is a baseline
-    assert 65 <= np.median(a.trace.n_inliers[5:]) <= 90
-    # the estimate is close to the truth after 2 s of baseline (sign aligned to the truth)
-    est, true = a.trace.normalised("est")[-1], a.trace.normalised("true")[-1]
+    np.testing.assert_array_equal(a.trace.pose, b.trace.pose)
+    assert not np.array_equal(np.nan_to_num(a.trace.tensor_est),
+                              np.nan_to_num(c.trace.tensor_est))
+
+
+def test_bearings_mode_reports_estimates_and_starts_untrustworthy():
+    r = simulate(config(pose=(-2.0, -8.0, 17.0), seed=1), SimulationConfig(duration_s=8.0),
+                 trace=True)
+    tr = r.trace
+    boot = [k for k, p in enumerate(tr.phase) if p == "bootstrap"]
+    assert boot and not tr.trustworthy[boot[0]]          # no baseline at the start
+    # with 20 % wrong matches RANSAC keeps about 80 % of the 100 landmarks' triplets
+    with_est = tr.n_inliers[tr.n_inliers > 0]
+    assert 60 <= np.median(with_est) <= 90
+    later = [k for k in range(tr.t.size) if tr.trustworthy[k]]
+    assert later, "the estimate becomes trustworthy within 8 s"
+    est, true = tr.normalised("est")[later[-1]], tr.normalised("true")[later[-1]]
     assert np.max(np.abs(est - true)) < 0.2
 
 
-def test_bearings_mode_zero_baseline_is_untrustworthy():
-    ctl = Scripted(v=0.0, w=0.0, t_end=0.5)
-    r = run((-2.0, -8.0, 0.3), controller=ctl, config=SimulationConfig(tensor="bearings"), seed=1)
-    assert not r.trace.trustworthy[0]
-    assert r.invalid_cycles == r.trace.t.size
+def test_the_initial_view_is_collected_by_the_loop_before_bootstrap():
+    r = simulate(config(seed=2), SimulationConfig(duration_s=3.0), trace=True)
+    assert r.trace.phase[0] == "arming"
+    first = r.trace.phase.index("bootstrap")
+    assert np.all(r.trace.v[:first] == 0.0) and np.all(r.trace.w[:first] == 0.0)
+    # 10 frames at 20 Hz after the base is ready (3 polls)
+    assert r.phase_durations["arming"] == pytest.approx(13 / 20.0, abs=0.1)
 
 
 @pytest.mark.parametrize("bad", [(0.0, 0.0, 0.3), (1.0, math.nan, 0.0), (1.0, 2.0), "abc"])
-def test_bad_initial_pose(bad):
-    with pytest.raises(ValueError):
-        run(bad, controller=Scripted())
+def test_bad_initial_pose_is_a_config_error(bad):
+    with pytest.raises(ConfigError):
+        validate_config({"transport": {"kind": "sim", "initial_pose": bad}})
+
+
+def test_another_transport_is_refused():
+    cfg = validate_config({"transport": {"kind": "can"}, "target": {"view_file": "v.json"}})
+    with pytest.raises(ConfigError, match="transport kind 'sim'"):
+        simulate(cfg)
 
 
 def test_parse_pose():
@@ -143,11 +138,12 @@ def test_spread_poses_cover_the_range():
 
 def test_plots_need_traces(tmp_path):
     from firmware_py.app.plots import write_figures
-    r = run((0.0, -4.0, 0.0), controller=Scripted(t_end=0.5), record=False)
+    cfg = config(tensor="metric")
+    r = simulate(cfg, SimulationConfig(duration_s=1.0))
     with pytest.raises(ValueError):
         write_figures([r], tmp_path)
     with pytest.raises(ValueError):
         write_figures([], tmp_path)
-    r = run((0.0, -4.0, 0.0), controller=Scripted(t_end=0.5))
+    r = simulate(cfg, SimulationConfig(duration_s=1.0), trace=True)
     names = sorted(p.name for p in write_figures([r, r], tmp_path / "two"))
     assert names == ["inputs.png", "outputs.png", "paths.png", "states.png", "tensor.png"]

@@ -3,11 +3,13 @@
 Sections (each model lives with the code it configures; this module composes them):
 
 =============  =================================================================
+preset         a scale preset (``paper`` | ``room``, package data ``presets/``) that
+               the file starts from; the file's own keys win (`with_preset`)
 robot          `firmware_py.core.robot.RobotConfig` (geometry, limits)
-controller     `firmware_py.core.control.ControllerConfig`
-estimation     `firmware_py.core.tensor.EstimationConfig`
-loop           `firmware_py.runtime.loop.LoopConfig` (rate, staleness)
-supervisor     `firmware_py.runtime.supervisor.SupervisorConfig`
+controller     `firmware_py.core.config.ControllerConfig`
+estimation     `firmware_py.core.config.EstimationConfig`
+loop           `firmware_py.runtime.config.LoopConfig` (rate, staleness)
+supervisor     `firmware_py.runtime.config.SupervisorConfig`
 transport      one of `SimTransport` (kind: sim), `CanTransport` (kind: can),
                `MavlinkTransport` (kind: mavlink), chosen by ``kind``
 target         `TargetConfig` (the taught target view)
@@ -36,15 +38,12 @@ from drivers.config import (
     CaptureConfig,
     MavlinkTransportConfig,
 )
-from firmware_py.core.control import ControllerConfig
+from firmware_py.core.config import REFERENCE_FRAMES, ControllerConfig, EstimationConfig
 from firmware_py.core.robot import RobotConfig
 from firmware_py.core.schema import STRICT, ConfigError, SafePath, parse_yaml, read_yaml, validate
-from firmware_py.core.tensor import EstimationConfig
-from firmware_py.data import data_file
-from firmware_py.runtime.loop import LoopConfig
-from firmware_py.runtime.supervisor import SupervisorConfig
-from firmware_py.vision.camera_model import CameraConfig
-from firmware_py.vision.config import FrontendConfig
+from firmware_py.data import PRESET_NAMES, data_file, preset
+from firmware_py.runtime.config import LoopConfig, SupervisorConfig
+from firmware_py.vision.config import CameraConfig, FrontendConfig
 from hil_sim.config import (
     ROOM_SCENE,
     PlantConfig,
@@ -72,6 +71,8 @@ class SimTransport(BaseModel):
     frame_latency:  capture-to-delivery delay of a frame, s.
     tensor:         "bearings" (estimated from the sensor) or "metric" (ground truth, eq. 3).
     arm_polls:      polls the simulated base takes to become ready.
+    target_frames:  still frames at the origin averaged into the target view
+                    (`views.average_frames`; without ``target.view_file``).
     """
 
     model_config = STRICT
@@ -86,6 +87,7 @@ class SimTransport(BaseModel):
     frame_latency: float = Field(default=0.0, ge=0.0, le=1.0)
     tensor: Literal["bearings", "metric"] = "bearings"
     arm_polls: int = Field(default=3, ge=1, le=10_000)
+    target_frames: int = Field(default=REFERENCE_FRAMES, ge=1, le=1000)
 
 
 class CanTransport(BaseModel):
@@ -169,6 +171,7 @@ class Tt1dConfig(BaseModel):
 
     model_config = STRICT
 
+    preset: Literal[PRESET_NAMES] | None = None
     robot: RobotConfig = RobotConfig()
     controller: ControllerConfig = ControllerConfig()
     estimation: EstimationConfig = EstimationConfig()
@@ -212,9 +215,35 @@ def cross_check(cfg: Tt1dConfig) -> list[str]:
     return problems
 
 
+def merged(base, over):
+    """``over`` laid on ``base``: mappings key by key (recursively), anything else from
+    ``over``. Neither is modified."""
+    if not (isinstance(base, dict) and isinstance(over, dict)):
+        return over
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = merged(base[key], value) if key in base else value
+    return out
+
+
+def with_preset(data):
+    """The file's mapping laid on its ``preset`` (none named: unchanged). The preset's
+    transport section applies only to a file whose transport has the preset's kind (or
+    none): a CAN robot takes the room gains and limits, not the simulated scene."""
+    if not isinstance(data, dict) or data.get("preset") not in PRESET_NAMES:
+        return data
+    base = preset(data["preset"])
+    transport = data.get("transport", {})
+    kind = transport.get("kind", "sim") if isinstance(transport, dict) else None
+    if kind != base.get("transport", {}).get("kind"):
+        base.pop("transport", None)
+    return merged(base, data)
+
+
 def validate_config(data: dict, source: str = "<config>") -> Tt1dConfig:
-    """Mapping -> Tt1dConfig, or ConfigError listing every problem."""
-    cfg = validate(Tt1dConfig, data, source)
+    """Mapping (with its `preset` applied) -> Tt1dConfig, or ConfigError listing every
+    problem."""
+    cfg = validate(Tt1dConfig, with_preset(data), source)
     problems = cross_check(cfg)
     if problems:
         raise ConfigError(source, problems)
@@ -234,6 +263,18 @@ def load_config(path=None) -> Tt1dConfig:
     if cfg.target.view_file is not None and not Path(cfg.target.view_file).is_absolute():
         cfg.target.view_file = str((p.parent / cfg.target.view_file).resolve())
     return cfg
+
+
+def controller_config(cfg: Tt1dConfig) -> ControllerConfig:
+    """The controller section as the loop's controller runs it: its saturation
+    (``max_linear_velocity`` m/s, ``max_angular_velocity`` rad/s) capped at the robot's
+    ``linear.x`` and ``angular.z`` velocity limits, so that the command it plans, and the
+    commanded path its phase bounds count, is the one the supervisor lets through."""
+    c, robot = cfg.controller, cfg.robot
+    caps = {"max_linear_velocity": (c.max_linear_velocity, robot.linear.x.max_velocity),
+            "max_angular_velocity": (c.max_angular_velocity, robot.angular.z.max_velocity)}
+    update = {k: limit for k, (own, limit) in caps.items() if limit is not None and limit < own}
+    return c.model_copy(update=update) if update else c
 
 
 def resolved(cfg: Tt1dConfig) -> dict:

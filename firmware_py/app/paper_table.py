@@ -1,9 +1,13 @@
 """`tt1d paper-table`: the paper's Table I reproduced beside ours.
 
 The four initial poses of section V, the paper's gains, the `paper` strategy, the metric
-tensor, with phi1 known and with phi1 fixed to 0 in the controller. Prints our final
-x, z (cm) and phi (deg) next to Table I's. Exit code 0 when every run is done and within
-the acceptance tolerances (|x|, |z| <= 2 cm, |phi| <= 0.5 deg), 1 otherwise, 2 bad usage.
+tensor, with phi1 known and with phi1 fixed to 0 in the controller, each run through the
+firmware loop (`closed_loop.simulate`) at `TABLE_RATE_HZ` on the paper preset: the
+paper's robot, limited only by the controller's own saturation (docs/control.md).
+``--config`` replaces the preset by a file (its strategy, phi1 mode and tensor are set
+as above). Prints our final x, z (cm) and phi (deg) next to Table I's. Exit code 0 when
+every run is done and within the acceptance tolerances (|x|, |z| <= 2 cm, |phi| <= 0.5
+deg), 1 otherwise, 2 bad usage.
 """
 
 from __future__ import annotations
@@ -13,10 +17,11 @@ import json
 import math
 import sys
 
-from firmware_py.app.simulate import add_common, load_sections
+from firmware_py.app.closed_loop import simulate
+from firmware_py.app.simulate import add_common, configure
 from firmware_py.app.usage import UsageError
 from firmware_py.core.angles import wrap
-from hil_sim.offline import PAPER_POSES, run
+from hil_sim.offline import PAPER_POSES
 
 #: Table I of the paper: final (x cm, z cm, phi deg) per initial pose, for phi1 known and
 #: phi1 fixed to 0 in the controller (reference data, printed beside our figures).
@@ -29,6 +34,7 @@ TABLE_I: dict[str, tuple[tuple[float, float, float], ...]] = {
 
 ACCEPT_CM = 2.0
 ACCEPT_DEG = 0.5
+TABLE_RATE_HZ = 100.0   # loop and frame rate of the table's runs, Hz
 
 
 def register(subparsers) -> None:
@@ -39,16 +45,20 @@ def register(subparsers) -> None:
     p.set_defaults(func=main)
 
 
-def table(sections: dict, record: bool = False) -> tuple[list[dict], list]:
-    """Rows (dicts, cm and deg) for the 4 poses x 2 phi1 modes, and the results."""
-    sim = sections["simulation"].model_copy(update={"tensor": "metric"})
+def table(path: str | None = None, scale: str | None = None, record: bool = False
+          ) -> tuple[list[dict], list]:
+    """Rows (dicts, cm and deg) for the 4 poses x 2 phi1 modes, and the results
+    (`closed_loop.SimulationResult`, with traces when ``record``); the configuration as
+    `simulate.configure` reads it. Raises UsageError for a bad file."""
     rows, results = [], []
     for mode in ("known", "zero"):
-        ctrl = sections["controller"].model_copy(update={"strategy": "paper", "phi1_mode": mode})
-        ctrl = type(ctrl).model_validate(ctrl.model_dump())
         for pose, paper in zip(PAPER_POSES, TABLE_I[mode], strict=True):
-            r = run((pose[0], pose[1], math.radians(pose[2])), ctrl, sim,
-                    estimation=sections["estimation"], plant=sections["plant"], record=record)
+            overrides = {"controller": {"strategy": "paper", "phi1_mode": mode},
+                         "loop": {"rate_hz": TABLE_RATE_HZ},
+                         "transport": {"tensor": "metric", "initial_pose": list(pose),
+                                       "frame_rate_hz": TABLE_RATE_HZ}}
+            cfg, sim = configure(path, scale, overrides)
+            r = simulate(cfg, sim, trace=record)
             x, z, phi = r.final
             ours = (100.0 * x, 100.0 * z, math.degrees(wrap(phi)))
             rows.append({
@@ -81,11 +91,10 @@ def format_table(rows: list[dict]) -> str:
 
 def main(args) -> int:
     try:
-        sections = load_sections(args.config)
+        rows, results = table(args.config, args.scale, record=args.plot is not None)
     except UsageError as exc:
         print(f"tt1d paper-table: {exc}", file=sys.stderr)
         return 2
-    rows, results = table(sections, record=args.plot is not None)
     if args.plot:
         from pathlib import Path
 

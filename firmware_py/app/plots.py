@@ -23,9 +23,10 @@ from typing import TYPE_CHECKING
 import matplotlib.pyplot as plt
 import numpy as np
 
-if TYPE_CHECKING:  # the offline simulator's result type (hil_sim.offline)
-    from hil_sim.offline import SimulationResult
 from firmware_py.core.tensor import IDX
+
+if TYPE_CHECKING:  # the simulated run's result type
+    from firmware_py.app.closed_loop import SimulationResult
 
 FIGURES = ("paths", "states", "outputs", "inputs", "tensor")
 

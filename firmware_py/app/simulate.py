@@ -1,15 +1,22 @@
-"""`tt1d simulate`: one offline closed-loop homing run (deterministic, not real time).
+"""`tt1d simulate`: one homing run of the firmware loop on the in-process simulator, on
+virtual time (deterministic, as fast as the CPU allows; `firmware_py.app.closed_loop`).
 
+    tt1d simulate                                   # the paper preset: pose 2 of Table I
     tt1d simulate --initial=-4,-14,-24 --strategy paper --phi1 known --tensor metric
-    tt1d simulate --initial=3,-6,-10 --tensor bearings --noise-deg 0.2 --outlier-ratio 0.2 \
-        --landmarks 100 --rate 20 --seed 3 --json
-    tt1d simulate --initial=-8,-12,-33.69 --strategy paper --plot out/
-    tt1d simulate --tensor bearings --record runs/     # a run record with run.mcap
+    tt1d simulate --scale room --initial=1,-2,30 --seed 3 --json
+    tt1d simulate --config robot.yaml --record runs/   # your robot, with a run record
+
+The configuration is a whole tt1d file (``--config``; transport kind sim), or the scale
+preset ``--scale`` (default paper) when none is given: robot limits, supervisor, loop and
+the simulated scene act as they would on the robot. An optional top-level ``simulation``
+section (`closed_loop.SimulationConfig`: duration, success tolerances) is read by this
+command only. Flags override the file: ``--rate`` sets the loop rate and the frame rate,
+the sensor and world flags the sim transport's.
 
 Prints the final pose (x, z m, phi deg), switch time, phase durations, success and the
-chattering rate (sign changes of v and w per simulated second); `--json` prints one JSON
-object instead. ``--record DIR`` writes a run record under DIR (``<date-time>-simulate/``:
-telemetry.csv, events.jsonl, run.mcap, summary.json; `firmware_py.app.sim_record`) for
+chattering rate (sign changes of the sent v and w per simulated second); ``--json``
+prints one JSON object instead. ``--record DIR`` writes the loop's run record under DIR
+(``<date-time>-simulate/``: telemetry.csv, events.jsonl, run.mcap, summary.json) for
 ``tt1d report`` and Foxglove. Exit code 0: success, 1: the run failed (not done, or
 outside the success tolerances; also: the figures could not be written), 2: bad usage or
 configuration, or an unwritable ``--plot`` / ``--record`` directory (checked before the
@@ -23,18 +30,14 @@ import json
 import math
 import sys
 
-from pydantic import BaseModel, ValidationError
-
-from firmware_py.app.config import validate_config
+from firmware_py.app.closed_loop import SimulationConfig, SimulationResult, simulate
+from firmware_py.app.config import Tt1dConfig, merged, validate_config
 from firmware_py.app.output_paths import check_output_dir
-from firmware_py.app.sim_record import SimRecorder
 from firmware_py.app.usage import UsageError
-from firmware_py.core.control import ControllerConfig
 from firmware_py.core.schema import ConfigError, read_yaml, validate
-from firmware_py.core.tensor import EstimationConfig
+from firmware_py.data import PRESET_NAMES
 from hil_sim.cli_args import BadArgument, count, non_negative, parse_pose, positive, ratio, seed
-from hil_sim.config import PlantConfig, check_start_pose
-from hil_sim.offline import SimulationConfig, SimulationResult, run
+from hil_sim.config import check_start_pose
 
 
 def pose_arg(text: str) -> tuple[float, float, float]:
@@ -47,71 +50,83 @@ def pose_arg(text: str) -> tuple[float, float, float]:
 
 
 # ------------------------------------------------------------------ configuration
-def load_sections(path: str | None) -> dict[str, BaseModel]:
-    """The controller, estimation, simulation and plant settings for a run.
+def flag_overrides(args) -> dict:
+    """The configuration keys the command-line flags set (absent flags: none)."""
+    def given(**kv):
+        return {k: v for k, v in kv.items() if v is not None}
 
-    The file is the application configuration (`firmware_py.app.config`, validated whole:
-    controller, estimation, and transport.plant when the transport is the simulator), plus
-    an optional top-level `simulation` section (`SimulationConfig`) that only this command
-    reads; it is taken out before the application config is validated. Missing sections
-    take their defaults. Raises UsageError listing the problems."""
-    if path is None:
-        return {"controller": ControllerConfig(), "estimation": EstimationConfig(),
-                "simulation": SimulationConfig(), "plant": PlantConfig()}
+    out: dict = {}
+    controller = given(strategy=getattr(args, "strategy", None),
+                       phi1_mode=getattr(args, "phi1", None))
+    if controller:
+        out["controller"] = controller
+    rate = getattr(args, "rate", None)
+    if rate is not None:
+        out["loop"] = {"rate_hz": rate}
+    initial = getattr(args, "initial", None)
+    transport = given(tensor=getattr(args, "tensor", None), seed=getattr(args, "seed", None),
+                      frame_rate_hz=rate,
+                      initial_pose=None if initial is None else [
+                          initial[0], initial[1], math.degrees(initial[2])])
+    sensor = given(noise_deg=getattr(args, "noise_deg", None),
+                   outlier_ratio=getattr(args, "outlier_ratio", None),
+                   dropout_ratio=getattr(args, "dropout_ratio", None))
+    if sensor:
+        transport["sensor"] = sensor
+    landmarks = getattr(args, "landmarks", None)
+    if landmarks is not None:
+        transport["world"] = {"landmarks": landmarks}
+    if transport:
+        out["transport"] = transport
+    return out
+
+
+def configure(path: str | None, scale: str | None, overrides: dict,
+              duration_s: float | None = None) -> tuple[Tt1dConfig, SimulationConfig]:
+    """(the run's configuration, its `SimulationConfig`) from the
+    file at ``path`` (None: the preset ``scale``, default paper) with ``overrides`` laid on
+    it; records are off unless the caller turns them on. Raises UsageError listing the
+    problems (each with its key path)."""
+    source = "<preset>" if path is None else str(path)
     try:
-        data = read_yaml(path)
-        sim_section = data.pop("simulation", None)
-        cfg = validate_config(data, str(path))
-        simulation = validate(SimulationConfig, sim_section or {}, f"{path}: simulation")
+        data = {} if path is None else read_yaml(path)
+        section = data.pop("simulation", None)
+        if scale is not None or path is None:
+            data["preset"] = scale or "paper"
+        transport = data.get("transport")
+        if isinstance(transport, dict) and transport.get("kind", "sim") != "sim":
+            raise ConfigError(source, [f"transport.kind: tt1d simulate runs the in-process "
+                                       f"simulator (kind 'sim'), got {transport['kind']!r}"])
+        data = merged(data, overrides)
+        data = merged(data, {"transport": {"kind": "sim"}, "logging": {"record": False}})
+        cfg = validate_config(data, source)
+        sim = validate(SimulationConfig, section or {}, f"{source}: simulation")
     except ConfigError as exc:
         raise UsageError(str(exc)) from None
-    plant = cfg.transport.plant if cfg.transport.kind == "sim" else PlantConfig()
-    return {"controller": cfg.controller, "estimation": cfg.estimation, "plant": plant,
-            "simulation": simulation}
-
-
-def _update(model: BaseModel, **changes) -> BaseModel:
-    """model with the non-None changes applied, re-validated (UsageError on bad values)."""
-    data = model.model_dump()
-    data.update({k: v for k, v in changes.items() if v is not None})
-    try:
-        return type(model).model_validate(data)
-    except ValidationError as exc:
-        raise UsageError(str(exc)) from None
-
-
-def configure(args) -> dict:
-    """Config sections from --config, with the command-line flags applied on top."""
-    s = load_sections(args.config)
-    s["controller"] = _update(s["controller"], strategy=args.strategy, phi1_mode=args.phi1)
-    sim = s["simulation"]
-    sensor = _update(sim.sensor, noise_deg=args.noise_deg, outlier_ratio=args.outlier_ratio,
-                     dropout_ratio=args.dropout_ratio)
-    world = _update(sim.world, landmarks=args.landmarks)
-    s["simulation"] = _update(sim, tensor=args.tensor, rate_hz=args.rate,
-                              duration_s=args.duration, sensor=sensor.model_dump(),
-                              world=world.model_dump())
-    return s
+    if duration_s is not None:
+        sim = sim.model_copy(update={"duration_s": duration_s})
+    return cfg, sim
 
 
 # ------------------------------------------------------------------ command
 def add_common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", metavar="YAML", help="application config file (its controller, "
-                   "estimation and transport.plant sections) plus an optional 'simulation' "
-                   "section; flags override it")
+    p.add_argument("--config", metavar="YAML", help="a tt1d configuration (transport kind "
+                   "sim) plus an optional 'simulation' section; flags override it")
+    p.add_argument("--scale", choices=PRESET_NAMES, help="the scale preset to start from "
+                   "(default without --config: paper; with it: the file's)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--plot", metavar="DIR", help="write the paper's figures (PNG) into DIR")
-    p.add_argument("--record", metavar="DIR", help="write a run record (with run.mcap) "
-                   "under DIR")
+    p.add_argument("--record", metavar="DIR", help="write the loop's run record (with "
+                   "run.mcap) under DIR")
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("simulate", help="offline closed-loop homing simulation",
-                              description=__doc__,
+    p = subparsers.add_parser("simulate", help="one homing run of the firmware loop on the "
+                              "in-process simulator", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--initial", type=pose_arg, default=parse_pose("-4,-14,-24"),
-                   metavar="X,Z,PHI_DEG",
-                   help="initial pose, m, m, degrees (default -4,-14,-24; use --initial=-4,...)")
+    p.add_argument("--initial", type=pose_arg, metavar="X,Z,PHI_DEG",
+                   help="initial pose, m, m, degrees (default: the configuration's; "
+                   "use --initial=-4,...)")
     p.add_argument("--strategy", choices=("paper", "aligned"), help="control strategy")
     p.add_argument("--phi1", choices=("known", "zero", "estimated"),
                    help="initial heading given to the controller")
@@ -120,8 +135,8 @@ def register(subparsers) -> None:
     p.add_argument("--outlier-ratio", type=ratio, help="wrong-match probability, [0, 1)")
     p.add_argument("--dropout-ratio", type=ratio, help="dropout probability, [0, 1)")
     p.add_argument("--landmarks", type=count, help="number of landmarks")
-    p.add_argument("--seed", type=seed, default=0, help="random seed (default 0)")
-    p.add_argument("--rate", type=positive, help="control and sensing rate, Hz")
+    p.add_argument("--seed", type=seed, help="random seed (default: the configuration's)")
+    p.add_argument("--rate", type=positive, help="loop and frame rate, Hz")
     p.add_argument("--duration", type=positive, help="longest simulated time, s")
     add_common(p)
     p.set_defaults(func=main)
@@ -139,34 +154,32 @@ def report_text(r: SimulationResult) -> str:
         f"{r.rate_hz:g} Hz, seed {r.seed}",
         "switch time  " + ("-" if r.switch_time is None else f"{r.switch_time:.2f} s"),
         "phases       " + ", ".join(f"{k} {v:.2f} s" for k, v in r.phase_durations.items()),
-        f"duration     {r.duration_s:.2f} s  done={r.done}  invalid cycles={r.invalid_cycles}",
+        f"duration     {r.duration_s:.2f} s  result={r.result}  done={r.done}  "
+        f"invalid cycles={r.invalid_cycles}",
+        f"speed        max |v| {r.max_speed:.3f} m/s, max |w| {r.max_turn_rate:.3f} rad/s",
         f"chattering   {r.chattering:.2f} sign changes/s (v {r.chattering_v:.2f}, "
         f"w {r.chattering_w:.2f})",
         f"success      {r.success}",
     ]
+    if r.fault:
+        lines.append(f"fault        {r.fault}")
     return "\n".join(lines)
 
 
 def main(args) -> int:
     try:
-        s = configure(args)
+        cfg, sim = configure(args.config, args.scale, flag_overrides(args),
+                                   args.duration)
         for option, path in (("--plot", args.plot), ("--record", args.record)):
             if path:
                 check_output_dir(path, option)
     except UsageError as exc:
         print(f"tt1d simulate: {exc}", file=sys.stderr)
         return 2
-    recorder = None
     if args.record:
-        recorder = SimRecorder(args.record, {
-            "command": "simulate", "seed": args.seed,
-            "initial": {"x": args.initial[0], "z": args.initial[1],
-                        "phi_deg": math.degrees(args.initial[2])},
-            **{name: section.model_dump(mode="json") for name, section in s.items()}})
-    r = run(args.initial, s["controller"], s["simulation"], estimation=s["estimation"],
-            plant=s["plant"], seed=args.seed, record=args.plot is not None, observer=recorder)
-    if recorder is not None:
-        recorder.close(r)
+        cfg = cfg.model_copy(update={"logging": cfg.logging.model_copy(
+            update={"record": True, "root_dir": str(args.record)})})
+    r = simulate(cfg, sim, trace=args.plot is not None, record=bool(args.record))
     if args.plot:
         from firmware_py.app.plots import write_figures
         try:
@@ -179,6 +192,6 @@ def main(args) -> int:
         print(json.dumps(r.to_dict()))
     else:
         print(report_text(r))
-        if recorder is not None:
-            print(f"run record   {recorder.path}")
+        if r.record_dir is not None:
+            print(f"run record   {r.record_dir}")
     return 0 if r.success else 1

@@ -35,14 +35,14 @@ from pathlib import Path
 import numpy as np
 
 from drivers.bearing_udp import BearingUdpSource
-from firmware_py.app.config import Tt1dConfig, resolved
+from firmware_py.app.config import Tt1dConfig, controller_config, resolved
 from firmware_py.core.clock import Clock, MonotonicClock, ScaledClock
 from firmware_py.core.control import HomingController
 from firmware_py.core.estimator import Estimator, MetricEstimator, OnlineEstimator
 from firmware_py.core.frames import BearingFrame
 from firmware_py.core.ports import BaseDriver, BearingSource, DriverError
 from firmware_py.core.schema import ConfigError
-from firmware_py.core.views import REFERENCE_FRAMES, average_frames
+from firmware_py.core.views import average_frames
 from firmware_py.runtime.loop import CycleResult, FirmwareLoop
 from firmware_py.runtime.records import RunRecord
 from firmware_py.runtime.snapshot import ImageTap, LoopProbe
@@ -123,23 +123,22 @@ def build_transport(cfg: Tt1dConfig, clock: Clock) -> Transport:
 
 def _build_sim(cfg: Tt1dConfig, clock: Clock, target: BearingFrame | None) -> Transport:
     from drivers.fakes import FakeBase, SensorBearingSource
+    from hil_sim.offline import landmark_world
     from hil_sim.plant import Unicycle
     from hil_sim.sensor import BearingSensor
-    from hil_sim.world import LandmarkWorld
 
     t = cfg.transport
     x, z, phi_deg = t.initial_pose
     c1 = (float(x), float(z), math.radians(phi_deg))
     world_ss, sensor_ss, est_ss = np.random.SeedSequence(int(t.seed)).spawn(3)
-    world = LandmarkWorld.random(np.random.default_rng(world_ss), t.world,
-                                 path=[c1[:2], (0.0, 0.0)])
+    world = landmark_world(world_ss, t.world, c1)
     sensor = BearingSensor(world, t.sensor, np.random.default_rng(sensor_ss))
     plant = Unicycle(c1, t.plant)
     base = FakeBase(arm_polls=t.arm_polls, plant=plant)
-    source = SensorBearingSource(sensor, lambda: plant.pose, clock, rate_hz=t.frame_rate_hz,
-                                 latency=t.frame_latency)
+    source = SensorBearingSource(sensor, lambda: base.advance(clock.now()), clock,
+                                 rate_hz=t.frame_rate_hz, latency=t.frame_latency)
     if target is None:
-        target = average_frames(sensor.measure_still((0.0, 0.0, 0.0), REFERENCE_FRAMES, 0.0,
+        target = average_frames(sensor.measure_still((0.0, 0.0, 0.0), t.target_frames, 0.0,
                                                      outliers=False))
     estimator = MetricEstimator(c1, lambda: plant.pose) if t.tensor == "metric" else None
     return Transport(driver=base, source=source, target=target,
@@ -194,7 +193,7 @@ def build_loop(cfg: Tt1dConfig, *, clock: Clock | None = None,
     if target is not None:
         transport.target = target
     phi1 = transport.phi1 if cfg.controller.phi1_mode == "known" else None
-    controller = HomingController(cfg.controller, phi1=phi1)
+    controller = HomingController(controller_config(cfg), phi1=phi1)
     supervisor = Supervisor(cfg.robot, cfg.supervisor, max_frame_age=cfg.loop.max_frame_age)
     estimator = transport.estimator or OnlineEstimator(cfg.estimation, transport.rng)
     rec = record if isinstance(record, RunRecord) else None

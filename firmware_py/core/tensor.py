@@ -14,13 +14,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, Field
 
 from firmware_py.core import tensor_kernels as _kernels
-from firmware_py.core.schema import STRICT
+from firmware_py.core.config import EstimationConfig
 from firmware_py.core.tensor_kernels import TensorWorkspace
 
 #: Flattened index of each named element, e.g. IDX["121"] == 2.
@@ -157,57 +155,6 @@ class TensorEstimate:
                               trustworthy=True, degeneracy=0.0, theta1=empty, theta2=empty,
                               theta3=empty, method="metric", sign_known=True,
                               info={"norm_m": norm})
-
-
-class EstimationConfig(BaseModel):
-    """Robust estimation of the tensor from bearing triplets (config section `estimation`)."""
-
-    model_config = STRICT
-
-    method: Literal["calibrated", "uncalibrated"] = "calibrated"
-    """calibrated: 6-D subspace of the two extra constraints, 5-triplet samples;
-    uncalibrated: all 8 elements, 7-triplet samples."""
-    ransac: bool = True
-    threshold_deg: float = Field(2.0, gt=0.0, le=45.0)
-    """Inlier threshold of the RANSAC stage on the Sampson angular error, deg."""
-    confidence: float = Field(0.999, gt=0.0, lt=1.0)
-    """Probability of drawing at least one all-inlier sample (adaptive iteration count)."""
-    max_iterations: int = Field(2000, ge=1)
-    batch: int = Field(1, ge=1, le=4096)
-    """Hypotheses between two updates of the adaptive iteration count (1: the count is
-    updated after every improving hypothesis)."""
-    rethreshold_sigmas: float = Field(3.0, gt=0.0)
-    """After RANSAC the threshold becomes this many robust sigmas of the inlier errors."""
-    min_threshold_deg: float = Field(0.02, gt=0.0)
-    lo_samples: int = Field(16, ge=0, le=1024)
-    """Local optimisation: least-squares fits of this many random halves of the inliers."""
-    refine_iterations: int = Field(12, ge=0, le=50)
-    """Sampson-weighted refits after the local optimisation (geometric refinement)."""
-    min_inliers: int = Field(8, ge=5)
-    max_degeneracy: float = Field(0.3, gt=0.0, le=1.0)
-    """An estimate whose `degeneracy` exceeds this is not trustworthy (no baseline yet)."""
-    resection: bool = True
-    """Online estimation (`firmware_py.core.estimator`): once the baseline suffices, resect the
-    current view against the fixed initial and target views instead of estimating a new
-    tensor every frame (well posed at the target). False: the raw per-frame estimate."""
-    baseline_parallax_ratio: float = Field(0.1, gt=0.0, le=1.0)
-    """The initial view's geometry is fixed when the median `estimator.start_parallax`
-    (noise / parallax) of the last `baseline_window` estimates is <= this."""
-    baseline_window: int = Field(5, ge=1, le=100)
-    triangulation_min_parallax_deg: float = Field(2.0, gt=0.0, lt=90.0)
-    """Points seen from views 1 and 3 under a smaller angle are not used by the resection."""
-    keyframes: int = Field(6, ge=0, le=50)
-    """Resection frames kept (spread along the path) to refine the initial view's geometry
-    after the baseline stage; 0 or 1: no refinement."""
-    keyframe_points: int = Field(30, ge=5, le=1000)
-    """Inliers kept per keyframe (evenly picked): the refinement's cost is about
-    keyframes x keyframe_points (about 0.5 ms at 6 x 30)."""
-    keyframe_spacing: float = Field(0.1, gt=0.0)
-    """A frame becomes a keyframe this far (units of the initial distance) from the initial
-    view and every kept keyframe."""
-    max_triplets: int = Field(512, ge=8, le=100_000)
-    """Triplets per frame the estimator's scratch buffers are sized for at construction; a
-    larger frame grows them once (one allocation in that cycle)."""
 
 
 _DEFAULT_CONFIG = EstimationConfig()

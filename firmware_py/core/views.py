@@ -20,10 +20,6 @@ from firmware_py.core import triplet_kernels
 from firmware_py.core.angles import wrap_array
 from firmware_py.core.frames import BearingFrame
 
-#: Frames of a still camera averaged into a reference view (the taught target view, a
-#: run's initial view) unless configured otherwise.
-REFERENCE_FRAMES = 10
-
 #: `average_frames` keeps a feature's bearings within this many robust standard
 #: deviations (1.4826 x the median absolute deviation) of its circular median
 OUTLIER_SIGMAS = 5.0

@@ -52,16 +52,15 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydantic import BaseModel, Field
 
-from firmware_py.core.clock import Clock, TimeScale
+from firmware_py.core.clock import Clock
 from firmware_py.core.control import Controller, ControlResult
 from firmware_py.core.estimator import Estimator
 from firmware_py.core.frames import BadFrameError, BearingFrame
 from firmware_py.core.ports import NOTIFY_SEVERITY_ERROR, BaseDriver, BaseFeedback, BearingSource
-from firmware_py.core.schema import STRICT
 from firmware_py.core.tensor import TensorEstimate
-from firmware_py.core.views import REFERENCE_FRAMES, average_frames, form_triplets
+from firmware_py.core.views import average_frames, form_triplets
+from firmware_py.runtime.config import LoopConfig
 from firmware_py.runtime.phases import Phase, PhaseError, PhaseMachine, Transition, controller_phase
 from firmware_py.runtime.records import (
     RunRecord,
@@ -101,31 +100,6 @@ def bad_frames_by_reason(counts: dict[str, int]) -> dict[str, int]:
     if rest > 0:
         out["other"] = rest
     return out
-
-
-class LoopConfig(BaseModel):
-    """The fixed-rate loop.
-
-    rate_hz:           cycle rate, Hz.
-    max_frame_age:     a bearing frame older than this is stale (hold), s.
-    min_triplets:      the initial view needs this many features shared with the target.
-    initial_frames:    consecutive fresh frames of the still robot averaged into the
-                       initial view (`views.average_frames`; 1: the first usable frame).
-    spin_s:            busy-wait at the end of each sleep to cut wake-up jitter, s.
-    time_scale:        simulated seconds per wall second (sim transport, or a HIL simulator
-                       peer with ``transport.hil``; 1 = real time; `check_time_scale`).
-    realtime_priority: SCHED_FIFO priority to request (1-99; None: normal scheduling).
-    """
-
-    model_config = STRICT
-
-    rate_hz: float = Field(default=30.0, gt=0.0, le=1000.0)
-    max_frame_age: float = Field(default=0.5, gt=0.0)
-    min_triplets: int = Field(default=8, ge=5)
-    initial_frames: int = Field(default=REFERENCE_FRAMES, ge=1, le=1000)
-    spin_s: float = Field(default=0.002, ge=0.0, le=0.01)
-    time_scale: TimeScale = 1.0
-    realtime_priority: int | None = Field(default=None, ge=1, le=99)
 
 
 # ----------------------------------------------------------------------------- timing

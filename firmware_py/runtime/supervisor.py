@@ -51,45 +51,18 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from pydantic import BaseModel, Field
-
 from firmware_py.core.control import Controller, ControlResult
 from firmware_py.core.kinematics import clamp, slew, wheel_speeds
 from firmware_py.core.ports import BaseFeedback
 from firmware_py.core.robot import RobotConfig
-from firmware_py.core.schema import STRICT, SafePath
 from firmware_py.core.tensor import TensorEstimate
+from firmware_py.runtime.config import SupervisorConfig
 from firmware_py.runtime.phases import Phase
 
 log = logging.getLogger("tt1d.supervisor")
 
 
 # ----------------------------------------------------------------------------- config
-class SupervisorConfig(BaseModel):
-    """Safety policy (times in s, loop clock).
-
-    min_inliers:        fewer RANSAC inliers than this makes the estimate unusable.
-    estimate_timeout:   hold after the estimate has been unusable this long.
-    feedback_timeout:   fault when the base has sent nothing for this long.
-    arm_timeout:        fault when the base is not ready this long after the start.
-    max_run_time:       fault when the run lasts longer (None: no limit).
-    max_hold_time:      fault when a hold lasts longer (None: hold forever).
-    hold_recovery_time: frames fresh and estimate usable this long ends a hold.
-    estop_file:         e-stop while this file exists (None: no file input).
-    """
-
-    model_config = STRICT
-
-    min_inliers: int = Field(default=8, ge=5)
-    estimate_timeout: float = Field(default=1.0, ge=0.0)
-    feedback_timeout: float = Field(default=0.5, gt=0.0)
-    arm_timeout: float = Field(default=10.0, gt=0.0)
-    max_run_time: float | None = Field(default=600.0, gt=0.0)
-    max_hold_time: float | None = Field(default=30.0, gt=0.0)
-    hold_recovery_time: float = Field(default=0.5, ge=0.0)
-    estop_file: SafePath | None = None
-
-
 # ----------------------------------------------------------------------------- verdicts
 @dataclass(frozen=True)
 class Verdict:

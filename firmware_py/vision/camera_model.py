@@ -25,87 +25,11 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, Field, model_validator
 
 from firmware_py.core.angles import wrap_array
-from firmware_py.core.schema import STRICT
-
-
-class CameraConfig(BaseModel):
-    """Calibration of the central camera (YAML section ``camera``).
-
-    width, height:   image size, px (frames of another size are rejected).
-    mode:            ``omni`` (azimuth about a centre) or ``panorama`` (columns -> azimuth).
-    u0, v0:          omni: image centre, px (default: the middle of the image).
-    forward_angle:   omni: image angle of the robot's forward axis, rad, clockwise from +u
-                     as displayed (default -pi/2: forward is up in the image).
-    clockwise:       bearings grow clockwise in the displayed image (omni), or to the right
-                     (panorama). True for an image "seen from above".
-    r_min, r_max:    omni: usable ring of radii about (u0, v0), px (r_max default: the
-                     largest circle inside the image).
-    projection:      panorama: ``equirectangular`` or ``cylindrical`` (rows only).
-    fov:             panorama: horizontal field of view of the whole width, rad.
-    forward_column:  panorama: column of the forward axis, px (default: width / 2).
-    row_min, row_max: panorama: usable rows, px.
-    """
-
-    model_config = STRICT
-
-    width: int = Field(640, ge=16, le=16384)
-    height: int = Field(480, ge=16, le=16384)
-    mode: Literal["omni", "panorama"] = "omni"
-    u0: float | None = None
-    v0: float | None = None
-    forward_angle: float = Field(-math.pi / 2, ge=-2 * math.pi, le=2 * math.pi)
-    clockwise: bool = True
-    r_min: float = Field(50.0, ge=0.0)
-    r_max: float | None = Field(None, gt=0.0)
-    projection: Literal["equirectangular", "cylindrical"] = "equirectangular"
-    fov: float = Field(2 * math.pi, gt=0.0, le=2 * math.pi)
-    forward_column: float | None = None
-    row_min: float = Field(0.0, ge=0.0)
-    row_max: float | None = None
-
-    @model_validator(mode="after")
-    def _check(self) -> "CameraConfig":
-        if self.mode == "omni":
-            u0, v0 = self.centre
-            if not (0.0 <= u0 < self.width and 0.0 <= v0 < self.height):
-                raise ValueError(f"camera centre ({u0}, {v0}) px lies outside the "
-                                 f"{self.width}x{self.height} image")
-            if self.ring[1] <= self.r_min:
-                raise ValueError(f"camera ring is empty: r_min={self.r_min} px >= "
-                                 f"r_max={self.ring[1]} px")
-        else:
-            lo, hi = self.rows
-            if hi <= lo:
-                raise ValueError(f"panorama row band is empty: {lo}..{hi} px")
-        return self
-
-    @property
-    def centre(self) -> tuple[float, float]:
-        """(u0, v0), px."""
-        u0 = (self.width - 1) / 2.0 if self.u0 is None else float(self.u0)
-        v0 = (self.height - 1) / 2.0 if self.v0 is None else float(self.v0)
-        return u0, v0
-
-    @property
-    def ring(self) -> tuple[float, float]:
-        """(r_min, r_max), px."""
-        if self.r_max is not None:
-            return float(self.r_min), float(self.r_max)
-        u0, v0 = self.centre
-        r = min(u0, v0, self.width - 1 - u0, self.height - 1 - v0)
-        return float(self.r_min), float(r)
-
-    @property
-    def rows(self) -> tuple[float, float]:
-        """(row_min, row_max), px, of a panorama."""
-        hi = self.height - 1.0 if self.row_max is None else float(self.row_max)
-        return float(self.row_min), hi
+from firmware_py.vision.config import CameraConfig
 
 
 class CameraModel:

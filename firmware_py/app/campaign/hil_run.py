@@ -33,15 +33,16 @@ MAX_WALL_TIME_S = 3600.0
 
 def scenario_data(settings: dict, p: dict) -> dict:
     """The `hil_sim.scenario.Scenario` mapping of the run."""
-    sim = settings["simulation"]
+    sim, config = settings["simulation"], settings["config"]
     return {
         "name": "campaign", "transport": settings["hil"]["link"],
         "camera": settings["hil"]["camera"],
         "initial": [p["x0"], p["z0"], p["phi0_deg"]], "seed": p["seed"],
-        "world": {**sim["world"], "landmarks": p["landmarks"]},
-        "sensor": {**sim["sensor"], "noise_deg": p["noise_deg"],
+        "world": {**config["transport"]["world"], "landmarks": p["landmarks"]},
+        "sensor": {**config["transport"]["sensor"], "noise_deg": p["noise_deg"],
                    "outlier_ratio": p["outlier_ratio"], "dropout_ratio": p["dropout_ratio"]},
-        "time_scale": settings["hil"]["time_scale"], "bearing_rate": sim["rate_hz"],
+        "time_scale": settings["hil"]["time_scale"],
+        "bearing_rate": config["loop"]["rate_hz"],
         "position_tolerance": sim["success_position_m"],
         "heading_tolerance": sim["success_heading_deg"],
         "max_wall_time": min(settings["timeout_s"], MAX_WALL_TIME_S),
@@ -52,9 +53,10 @@ def controller_data(settings: dict) -> dict:
     """The controller side's tt1d configuration mapping of the run."""
     source = data_file(f"hil-{settings['hil']['link']}.yaml")
     data = parse_yaml(source.read_text(encoding="utf-8"), str(source))
-    data["controller"] = dict(settings["controller"])
-    data["estimation"] = dict(settings["estimation"])
-    data["loop"] = {**(data.get("loop") or {}), "rate_hz": settings["simulation"]["rate_hz"]}
+    config = settings["config"]
+    data["controller"] = dict(config["controller"])
+    data["estimation"] = dict(config["estimation"])
+    data["loop"] = {**(data.get("loop") or {}), "rate_hz": config["loop"]["rate_hz"]}
     data["supervisor"] = {**(data.get("supervisor") or {}),
                           "max_run_time": settings["simulation"]["duration_s"]}
     data["logging"] = {**(data.get("logging") or {}), "record": False}

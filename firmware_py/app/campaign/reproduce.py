@@ -1,6 +1,6 @@
 """One campaign run again, by hand: the `tt1d simulate` configuration of a campaign
-(``DIR/simulate.yaml``: its controller, estimation and simulation sections) and the
-command line that repeats a run from it, bit for bit (offline transport)."""
+(``DIR/simulate.yaml``: the whole configuration of its runs and its simulation section)
+and the command line that repeats a run from it, bit for bit (offline transport)."""
 
 from __future__ import annotations
 
@@ -10,9 +10,7 @@ import shlex
 def simulate_config(settings: dict) -> dict:
     """The application configuration `tt1d simulate --config` reads for these settings
     (`spec.CampaignSpec.settings`); the per-run axes are its flags."""
-    return {"controller": settings["controller"], "estimation": settings["estimation"],
-            "transport": {"kind": "sim", "plant": settings["plant"]},
-            "simulation": settings["simulation"]}
+    return {**settings["config"], "simulation": settings["simulation"]}
 
 
 def simulate_argv(row: dict, config_path: str) -> list[str]:

@@ -30,17 +30,12 @@ from pydantic import (
 )
 
 from firmware_py.app.campaign.poses import MAX_RUNS, Poses, unique
+from firmware_py.app.config import resolved, validate_config
 from firmware_py.core.clock import TimeScale
-from firmware_py.core.control import ControllerConfig
+from firmware_py.core.config import REFERENCE_FRAMES, ControllerConfig, EstimationConfig
 from firmware_py.core.schema import STRICT, ConfigError, read_yaml, validate
-from firmware_py.core.tensor import EstimationConfig
-from firmware_py.core.views import REFERENCE_FRAMES
-from firmware_py.data import bundled_names, bundled_yaml, data_file
+from firmware_py.data import bundled_names, bundled_yaml, data_file, preset
 from hil_sim.config import (
-    PAPER_SCENE,
-    ROOM_SCENE,
-    PlantConfig,
-    SensorConfig,
     WorldConfig,
     check_start_pose,
 )
@@ -58,12 +53,11 @@ class SpecError(ConfigError, ValueError):
 
 @dataclass(frozen=True)
 class Preset:
-    """What ``scale`` sets: world, controller gains (over `ControllerConfig`'s defaults),
-    rate (Hz), longest run (simulated s), success tolerances (m, deg), default axes."""
+    """What ``scale`` sets: the scale preset's world, controller gains and rate (package
+    data ``presets/<scale>.yaml``, the one home of each), and the campaign's own longest
+    run (simulated s), success tolerances (m, deg) and default axes."""
 
-    world: WorldConfig
-    controller: dict
-    rate_hz: float
+    name: str
     duration_s: float
     position_m: float
     heading_deg: float
@@ -71,15 +65,28 @@ class Preset:
     outlier_ratio: tuple[float, ...]
     landmarks: tuple[int, ...]
 
+    @property
+    def world(self) -> WorldConfig:
+        return WorldConfig.model_validate(preset(self.name)["transport"]["world"])
 
-#: paper: section V's scene (landmarks 10-30 m, the paper's gains, 20 Hz; 10 cm, 1 deg);
-#: room: the embedded default's scene (config/default.yaml; 1.5-6 m, 10 Hz; 3 cm, 1 deg).
+    @property
+    def controller(self) -> dict:
+        """The preset's controller keys (strategy and phi1 mode are the spec's)."""
+        gains = dict(preset(self.name).get("controller") or {})
+        gains.pop("strategy", None)
+        gains.pop("phi1_mode", None)
+        return gains
+
+    @property
+    def rate_hz(self) -> float:
+        return float(preset(self.name)["loop"]["rate_hz"])
+
+
+#: paper: section V (presets/paper.yaml; 10 cm, 1 deg); room: the embedded default's
+#: scale (presets/room.yaml; 3 cm, 1 deg).
 PRESETS: dict[str, Preset] = {
-    "paper": Preset(PAPER_SCENE, {}, 20.0, 250.0, 0.10, 1.0, (0.2,), (0.2,), (100,)),
-    "room": Preset(ROOM_SCENE, {"tau": 12.0, "metric_normaliser": 1.5,
-                                "bootstrap_speed": 0.05, "bootstrap_max_duration": 40.0,
-                                "k_w": 1.0},
-                   10.0, 150.0, 0.03, 1.0, (0.2,), (0.2,), (60,)),
+    "paper": Preset("paper", 250.0, 0.10, 1.0, (0.2,), (0.2,), (100,)),
+    "room": Preset("room", 150.0, 0.03, 1.0, (0.2,), (0.2,), (60,)),
 }
 
 
@@ -148,11 +155,12 @@ class CampaignSpec(BaseModel):
                  wrong matches for every pose; a list crosses every pose with every seed).
     success:     tolerances (`Success`).
     reference_frames: still frames averaged into the target and the initial view
-                 (`hil_sim.offline.SimulationConfig.reference_frames`; 1: the paper's one).
+                 (``transport.target_frames``, ``loop.initial_frames``; 1: the paper's one).
     timeout_s:   wall-time limit of one run, s (then it is a failed run).
     controller:  controller keys over the preset's (not strategy / phi1_mode);
     estimation:  `EstimationConfig`.
-    transport:   ``offline`` (`hil_sim.offline`, deterministic) or ``hil`` (`hil`).
+    transport:   ``offline`` (the firmware loop on the in-process simulator, virtual
+                 time, deterministic: `closed_loop`) or ``hil`` (`hil`).
     """
 
     model_config = STRICT
@@ -256,23 +264,25 @@ class CampaignSpec(BaseModel):
         return _digest(self.resolved())
 
     def settings(self) -> dict:
-        """What every run shares (JSON friendly): transport, controller, estimation,
-        plant, simulation (`hil_sim.offline.SimulationConfig` without the axes), wall-time
-        limit and the HIL settings."""
-        world = PRESETS[self.scale].world
+        """What every run shares (JSON friendly): transport (how a run executes), config
+        (the whole tt1d configuration of a run, resolved: the scale preset, the spec's
+        controller, estimation, rate and reference frames, the sim transport; the per-run
+        axes are laid on it, `execute.run_config`), simulation (duration and success
+        tolerances, `closed_loop.SimulationConfig`), wall-time limit, HIL settings."""
         controller = {**self.controller.model_dump(mode="json"),
                       "strategy": self.strategy, "phi1_mode": self.phi1}
-        simulation = {"rate_hz": self.rate_hz, "duration_s": self.duration_s,
-                      "tensor": self.tensor, "world": world.model_dump(mode="json"),
-                      "sensor": SensorConfig().model_dump(mode="json"),
-                      "reference_outliers": False,
-                      "reference_frames": self.reference_frames,
+        config = validate_config({
+            "preset": self.scale, "controller": controller,
+            "estimation": self.estimation.model_dump(mode="json"),
+            "loop": {"rate_hz": self.rate_hz, "initial_frames": self.reference_frames},
+            "transport": {"kind": "sim", "tensor": self.tensor, "frame_rate_hz": self.rate_hz,
+                          "target_frames": self.reference_frames},
+            "logging": {"record": False}}, f"<campaign {self.name}>")
+        simulation = {"duration_s": self.duration_s,
                       "success_position_m": self.success.position_m,
                       "success_heading_deg": self.success.heading_deg}
-        out = {"transport": self.transport, "controller": controller,
-               "estimation": self.estimation.model_dump(mode="json"),
-               "plant": PlantConfig().model_dump(mode="json"), "simulation": simulation,
-               "timeout_s": self.timeout_s}
+        out = {"transport": self.transport, "config": resolved(config),
+               "simulation": simulation, "timeout_s": self.timeout_s}
         if self.transport == "hil":
             out["hil"] = self.hil.model_dump(mode="json")
         return out
