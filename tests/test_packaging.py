@@ -1,13 +1,17 @@
 """The package works installed from a wheel, outside the checkout: the wheel holds every
 module and the bundled data, and from another directory `tt1d check-config` (the
-embedded default) and `tt1d hil --time-scale 3` exit 0."""
+embedded default) and `tt1d hil --time-scale 3` exit 0, from the system interpreter or
+from inside a virtual environment (docs/testing.md)."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
+import site
 import subprocess
 import sys
+import sysconfig
 import zipfile
 from pathlib import Path
 
@@ -46,27 +50,53 @@ def test_the_wheel_holds_every_module_and_the_bundled_data(wheel):
     assert data - names == set()
 
 
+def running_site_dirs() -> list[str]:
+    """The site directories of the interpreter running the suite: a venv's own
+    site-packages when the suite runs inside one (plus the base's, if that venv was made
+    with --system-site-packages), else the system's; the user site if it is enabled."""
+    dirs = [*site.getsitepackages(), *(sysconfig.get_paths()[k] for k in ("purelib", "platlib"))]
+    if site.ENABLE_USER_SITE:
+        dirs.append(site.getusersitepackages())
+    return [d for d in dict.fromkeys(dirs) if Path(d).is_dir() and Path(d).resolve() != ROOT]
+
+
 @pytest.mark.hil
 def test_installed_wheel_runs_outside_the_checkout(wheel, tmp_path):
     venv = tmp_path / "venv"
-    # dependencies come from this interpreter's site-packages: the test checks the
-    # package, not PyPI; tt1d itself must come from the wheel (asserted below)
-    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)],
-                   check=True, timeout=120)
+    # A venv of its own (no --system-site-packages: made from inside a venv, that would
+    # give the base interpreter's packages, not the ones the suite runs with) into which
+    # the wheel goes; the dependencies come from the running interpreter's site
+    # directories, which a .pth written after the install appends to sys.path as plain
+    # entries (their own .pth files, such as an editable tt1d's finder, are not run). The
+    # test checks the package, not PyPI; tt1d itself must come from the wheel.
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120, env=env)
     py = venv / "bin" / "python"
     subprocess.run([str(py), "-m", "pip", "install", "--quiet", "--no-deps",
-                    "--disable-pip-version-check", str(wheel)], check=True, timeout=300)
+                    "--disable-pip-version-check", str(wheel)], check=True, timeout=300,
+                   env=env)
+    purelib = subprocess.run([str(py), "-c", "import sysconfig; "
+                              "print(sysconfig.get_paths()['purelib'])"], env=env,
+                             capture_output=True, text=True, check=True, timeout=60)
+    dependencies = running_site_dirs()
+    Path(purelib.stdout.strip(), "_tt1d_test_dependencies.pth").write_text(
+        "".join(f"{d}\n" for d in dependencies))
     work = tmp_path / "elsewhere"
     work.mkdir()
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     env["PATH"] = f"{venv / 'bin'}{os.pathsep}{env.get('PATH', '')}"
-    where = subprocess.run([str(py), "-c", "import firmware_py, firmware_py.data, drivers, "
-                            "hil_sim; print(firmware_py.__file__, firmware_py.data.__file__, "
-                            "drivers.__file__, hil_sim.__file__)"],
+    where = subprocess.run([str(py), "-c", "import json, sys, firmware_py, firmware_py.data, "
+                            "drivers, hil_sim; print(json.dumps({'files': [m.__file__ for m in "
+                            "(firmware_py, firmware_py.data, drivers, hil_sim)], 'path': "
+                            "sys.path, 'finders': [repr(f) for f in sys.meta_path]}))"],
                            cwd=work, env=env, capture_output=True, text=True, timeout=60,
                            check=True)
-    paths = where.stdout.split()
-    assert len(paths) == 4 and all(p.startswith(str(venv)) for p in paths), where.stdout
+    found = json.loads(where.stdout)
+    assert len(found["files"]) == 4, where.stdout
+    assert all(p.startswith(str(venv)) for p in found["files"]), where.stdout
+    # the checkout is not on the path, and no editable install's finder leads back to it
+    assert not any(p and Path(p).resolve() == ROOT for p in found["path"]), found["path"]
+    assert not any("editable" in f.lower() for f in found["finders"]), found["finders"]
+    assert set(dependencies) <= set(found["path"]), (dependencies, found["path"])
     tt1d = str(venv / "bin" / "tt1d")
     check = subprocess.run([tt1d, "check-config"], cwd=work, env=env, capture_output=True,
                            text=True, timeout=120)
