@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from firmware_py.app import wiring
 from firmware_py.app.campaign import execute
 from firmware_py.app.campaign.engine import dask_client
 from firmware_py.app.campaign.reproduce import simulate_argv
@@ -29,6 +30,7 @@ from firmware_py.app.campaign.spec import validate_spec
 from firmware_py.app.campaign.store import read_results
 from firmware_py.app.cli import main
 from firmware_py.app.usage import UsageError
+from firmware_py.core.control import HomingController
 
 ROOT = Path(__file__).resolve().parents[1]
 ISSUE_COLUMNS = ("x0", "z0", "phi0_deg", "noise_deg", "outlier_ratio", "landmarks", "seed",
@@ -213,34 +215,44 @@ def _run(spec: dict, clock=time.monotonic, **params) -> dict:
 def test_a_run_past_its_wall_time_limit_is_a_failed_run():
     ticks = iter(range(10**6))
 
-    def clock():            # one wall second per call: the limit passes after 20 cycles
+    def clock():            # one wall second per cycle: the limit passes after 20 cycles
         return float(next(ticks))
 
     row = _run({**SHORT, "timeout_s": 20}, clock=clock)
     assert not row["success"] and not row["done"] and row["final_phase"] == "bootstrap"
-    assert re.fullmatch(r"bootstrap: wall-time limit 20 s reached at t=1\.\d s \(simulated\)",
+    # 20 cycles of the room preset's 30 Hz loop (arming included), then one to stop
+    assert re.fullmatch(r"bootstrap: wall-time limit 20 s reached at t=0\.7 s \(simulated\)",
                         row["failure"]), row["failure"]
     assert math.isnan(row["position_error_m"]) and row["wall_s"] > 20
 
 
 def test_an_exception_in_a_run_is_a_failed_run(monkeypatch):
     row = _run(SHORT, landmarks=0)
-    assert row["failure"].startswith("start: ValidationError: ") and not row["success"]
-    real = execute.make_controller
+    assert row["failure"].startswith("start: ConfigError: ") and not row["success"]
+    assert "transport.world.landmarks" in row["failure"]
 
-    class Breaks:
-        def __init__(self, inner):
-            self.inner = inner
+    def broken(*args, **kwargs):
+        raise ZeroDivisionError("boom")
 
+    monkeypatch.setattr(execute, "simulate", broken)
+    row = _run(SHORT)
+    assert row["failure"] == "start: ZeroDivisionError: boom" and not row["success"]
+    assert row["key"] == "k" and row["x0"] == 0.8
+
+
+def test_a_controller_that_raises_is_a_fault_of_the_run(monkeypatch):
+    """The supervisor catches the controller's exception: the loop faults (zero sent)
+    and the campaign records the fault with its phase."""
+    class Breaks(HomingController):
         def step(self, t, estimate):
             if t >= 1.0:
                 raise ZeroDivisionError("boom")
-            return self.inner.step(t, estimate)
+            return super().step(t, estimate)
 
-    monkeypatch.setattr(execute, "make_controller", lambda c, p: Breaks(real(c, p)))
-    row = _run(SHORT)
-    assert row["failure"] == "bootstrap: ZeroDivisionError: boom"
-    assert row["final_phase"] == "bootstrap" and row["key"] == "k" and row["x0"] == 0.8
+    monkeypatch.setattr(wiring, "HomingController", Breaks)
+    row = _run({**SHORT, "duration_s": 5.0})
+    assert not row["success"] and not row["done"] and row["final_phase"] == "bootstrap"
+    assert "controller exception: ZeroDivisionError: boom" in row["failure"], row["failure"]
 
 
 def test_a_run_stuck_in_the_bootstrap_says_why():

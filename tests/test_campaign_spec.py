@@ -21,6 +21,7 @@ from firmware_py.app.campaign.spec import (
 from firmware_py.app.campaign.store import CampaignDir
 from firmware_py.app.cli import main
 from firmware_py.app.usage import UsageError
+from firmware_py.data import preset
 
 BASE = {"name": "t", "scale": "room", "poses": {"list": [[-0.55, -1.35, -35.0]]}}
 
@@ -49,15 +50,21 @@ def test_per_pose_seeds_give_every_start_its_own_world_and_noise():
 def test_presets_fill_what_the_file_leaves_out():
     s = spec()
     p = PRESETS["room"]
-    assert (s.rate_hz, s.duration_s, s.noise_deg, s.landmarks) == (10.0, 150.0, [0.2], [60])
+    # the rate is the room preset's (presets/room.yaml: the robot's 30 Hz loop)
+    assert (s.rate_hz, s.duration_s, s.noise_deg, s.landmarks) == (30.0, 150.0, [0.2], [60])
+    assert p.rate_hz == preset("room")["loop"]["rate_hz"]
     assert (s.success.position_m, s.success.heading_deg) == (0.03, 1.0)
     assert s.controller.tau == p.controller["tau"] == 12.0 and s.seeds == [0]
     s = spec(controller={"k_w": 2.0}, seeds=3, noise_deg=0.5, scale="paper")
     assert s.controller.k_w == 2.0 and s.controller.tau == 100.0   # paper: the defaults
     assert s.seeds == [0, 1, 2] and s.noise_deg == [0.5] and s.rate_hz == 20.0
     settings = s.settings()
-    assert settings["controller"]["strategy"] == "aligned"
-    assert settings["simulation"]["world"]["min_radius"] == 10.0
+    config = settings["config"]
+    assert config["controller"]["strategy"] == "aligned" and config["preset"] == "paper"
+    assert config["transport"]["world"]["min_radius"] == 10.0
+    assert config["loop"]["rate_hz"] == config["transport"]["frame_rate_hz"] == 20.0
+    # the paper preset's robot: the controller's own saturation, no acceleration limit
+    assert config["robot"]["linear"]["x"] == {"max_velocity": 1.0, "max_acceleration": None}
 
 
 def test_runs_are_the_product_in_order():

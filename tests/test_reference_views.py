@@ -1,6 +1,6 @@
 """Reference views from several frames: `views.average_frames`, the still-camera burst of
-the simulated sensor, the offline runner's and the floor's reference views, and the
-loop's collection of the initial view in ARMING (docs/estimation.md, "Reference views
+the simulated sensor, the sim transport's target view and the floor's reference views,
+and the loop's collection of the initial view in ARMING (docs/estimation.md, "Reference views
 from several frames")."""
 
 from __future__ import annotations
@@ -14,11 +14,15 @@ from test_loop_support import N_FEATURES, Rig, ScriptedController, frame
 
 from drivers.fakes import FakeBase
 from firmware_py.app.campaign.floor import final_position_bound
+from firmware_py.app.config import SimTransport, validate_config
+from firmware_py.app.wiring import build_transport
+from firmware_py.core.clock import SimClock
 from firmware_py.core.frames import BearingFrame
 from firmware_py.core.views import average_frames
+from firmware_py.runtime.config import LoopConfig
 from firmware_py.runtime.phases import Phase
 from hil_sim.config import SensorConfig, WorldConfig
-from hil_sim.offline import SimulationConfig, landmark_world, run
+from hil_sim.offline import landmark_world
 from hil_sim.sensor import BearingSensor
 from hil_sim.world import LandmarkWorld
 
@@ -182,40 +186,31 @@ def test_a_burst_needs_a_positive_frame_count(frames):
         _sensor(1, noise_deg=0.1).measure_still((0.0, -5.0, 0.0), frames)
 
 
-# ----------------------------------------------------------------------------- offline
-class _Views:
-    def __init__(self):
-        self.views = None
-
-    def cycle(self, t, pose, estimate, output, v, w, views, world):
-        if self.views is None:
-            self.views = views
+# ----------------------------------------------------------------------------- simulator
+def _sim_config(k, pose_deg=(-4.0, -14.0, -24.0), seed=5):
+    return validate_config({"preset": "paper", "loop": {"initial_frames": k},
+                            "transport": {"kind": "sim", "initial_pose": list(pose_deg),
+                                          "seed": seed, "target_frames": k}})
 
 
 @pytest.mark.parametrize("k", [1, 10])
-def test_offline_reference_views_are_averages_of_still_bursts(k):
-    c1, seed = (-4.0, -14.0, math.radians(-24.0)), 5
-    cfg = SimulationConfig(tensor="bearings", rate_hz=20.0, duration_s=0.1,
-                           reference_frames=k)
-    seen = _Views()
-    run(c1, config=cfg, seed=seed, record=False, observer=seen)
-    world_ss, sensor_ss, _ = np.random.SeedSequence(seed).spawn(3)
-    sensor = BearingSensor(landmark_world(world_ss, cfg.world, c1), cfg.sensor,
-                           np.random.default_rng(sensor_ss))
-    target = average_frames(sensor.measure_still((0.0, 0.0, 0.0), k, 0.0, outliers=False))
-    initial = average_frames(sensor.measure_still(c1, k, 0.0, outliers=False))
-    got_initial, _, got_target = seen.views
-    for got, want in ((got_initial, initial), (got_target, target)):
-        assert (got.ids == want.ids).all() and (got.bearings == want.bearings).all()
-    assert SimulationConfig().reference_frames == 10
+def test_the_simulated_target_view_is_the_average_of_a_still_burst(k):
+    cfg = _sim_config(k)
+    transport = build_transport(cfg, SimClock())
+    c1 = (-4.0, -14.0, math.radians(-24.0))
+    world_ss, sensor_ss, _ = np.random.SeedSequence(5).spawn(3)
+    sensor = BearingSensor(landmark_world(world_ss, cfg.transport.world, c1),
+                           cfg.transport.sensor, np.random.default_rng(sensor_ss))
+    want = average_frames(sensor.measure_still((0.0, 0.0, 0.0), k, 0.0, outliers=False))
+    got = transport.target
+    assert (got.ids == want.ids).all() and (got.bearings == want.bearings).all()
+    assert SimTransport().target_frames == 10 and LoopConfig().initial_frames == 10
 
 
 def test_the_floor_counts_the_frames_of_the_reference_views():
-    c1, seed = (-8.0, -12.0, math.radians(-33.69)), 2
-    one = final_position_bound(SimulationConfig(tensor="bearings", reference_frames=1),
-                               c1, seed)
-    ten = final_position_bound(SimulationConfig(tensor="bearings", reference_frames=10),
-                               c1, seed)
+    c1 = (-8.0, -12.0, math.radians(-33.69))
+    one = final_position_bound(_sim_config(1, seed=2), c1)
+    ten = final_position_bound(_sim_config(10, seed=2), c1)
     assert one is not None and ten == pytest.approx(one / math.sqrt(10), rel=1e-9)
 
 

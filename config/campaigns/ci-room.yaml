@@ -2,7 +2,7 @@
 # the embedded default's scene x 2 seeds, estimated tensor, 0.2 deg, 20 % wrong matches.
 #   tt1d campaign ci-room --out runs/ci-room --workers 2
 name: ci-room
-scale: room               # 60 landmarks 1.5-6 m, 10 Hz, 150 s, success 3 cm and 1 deg
+scale: room               # 60 landmarks 1.5-6 m, 30 Hz, 150 s, success 3 cm and 1 deg
 strategy: aligned
 tensor: bearings
 phi1: estimated
