@@ -29,23 +29,22 @@ return None forever (caught by the heartbeat timeout) and ``send`` raise
 ``BrokenPipeError`` / ``ConnectionResetError`` (``OSError``, not ``CanError``); both
 ``OSError`` and ``can.CanError`` from ``send``/``recv`` mean "bus lost": the bus is shut
 down, the fault latched, and reconnection is attempted every ``reconnect_interval`` s in
-a background thread so the loop never blocks (python-can's socketcand connect retries
-for 10 s; a TCP probe with ``connect_timeout`` runs first so a refused port fails fast).
+a background thread so the loop never blocks (the bus is opened by
+`drivers.can_bus.make_bus`, whose socketcand probe makes a refused port fail within
+``connect_timeout``).
 After a reconnection the driver is idle: `arm` again to drive.
 
 A lost bus is one log line: the fault (``CAN bus lost: CanError: Failed to receive: ...``,
 logged by the supervisor), counted in ``bus_lost``. python-can's socketcand client logs
 the same failure itself at ERROR, with the whole traceback in the message, before it
-raises it; `quiet_python_can` (installed by the driver and `make_bus`) drops those
-records.
+raises it; `drivers.can_bus.quiet_python_can` (installed by the driver and `make_bus`)
+drops those records.
 """
 
 from __future__ import annotations
 
 import contextlib
-import logging
 import math
-import socket
 import threading
 from collections import Counter
 from collections.abc import Callable
@@ -55,6 +54,7 @@ from typing import Protocol
 import can
 
 from drivers import cansimple as cs
+from drivers.can_bus import make_bus, quiet_python_can
 from drivers.config import CanTransportConfig
 from firmware_py.core.kinematics import body_velocity, wheel_speeds
 from firmware_py.core.ports import BaseDriver, BaseFeedback, DriverError
@@ -68,56 +68,6 @@ class RobotGeometry(Protocol):
     gear_ratio: float
     left_wheel_direction: int
     right_wheel_direction: int
-
-
-#: python-can loggers whose "Failed to receive" records repeat the error they raise.
-PYTHON_CAN_LOGGERS = ("can.interfaces.socketcand.socketcand",)
-
-
-class _RaisedAnyway(logging.Filter):
-    """Drops python-can's "Failed to receive" records and any with a traceback in the
-    message: the error is raised as well, and the driver reports it in one line."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        try:
-            text = record.getMessage()
-        except Exception:  # noqa: BLE001 - a malformed record is left to logging
-            return True
-        return not (text.startswith("Failed to receive")
-                    or "Traceback (most recent call last)" in text)
-
-
-_RAISED_ANYWAY = _RaisedAnyway()
-
-
-def quiet_python_can() -> None:
-    """Install the filter on `PYTHON_CAN_LOGGERS` (idempotent)."""
-    for name in PYTHON_CAN_LOGGERS:
-        logger = logging.getLogger(name)
-        if _RAISED_ANYWAY not in logger.filters:
-            logger.addFilter(_RAISED_ANYWAY)
-
-
-def _probe_socketcand(host: str, port: int, timeout: float) -> None:
-    """Connect, expect ``< hi >`` within timeout, close. Raises OSError / DriverError."""
-    with socket.create_connection((host, port), timeout=timeout) as sock:
-        sock.settimeout(timeout)
-        greeting = sock.recv(64)
-    if not greeting.startswith(b"< hi >"):
-        raise DriverError(f"socketcand at {host}:{port} did not greet (got {greeting!r})")
-
-
-def make_bus(config: CanTransportConfig) -> can.BusABC:
-    """Open the python-can bus described by config (blocking, bounded for socketcand)."""
-    quiet_python_can()
-    if config.interface == "socketcand":
-        _probe_socketcand(config.host, config.port, config.connect_timeout)
-        return can.Bus(interface="socketcand", channel=config.channel, host=config.host,
-                       port=config.port, tcp_tune=config.tcp_tune)
-    kwargs = {}
-    if config.bitrate is not None:
-        kwargs["bitrate"] = config.bitrate
-    return can.Bus(interface=config.interface, channel=config.channel, **kwargs)
 
 
 @dataclass
@@ -138,7 +88,7 @@ class OdriveCanDriver(BaseDriver):
     """Two ODrive axes (left, right wheel) over CANSimple; see the module docstring.
 
     bus_factory: called (possibly in a background thread) to open the bus; default
-                 `make_bus(config)`. Tests inject a python-can virtual bus here.
+                 `drivers.can_bus.make_bus(config)`. Tests inject a python-can virtual bus here.
     """
 
     def __init__(self, config: CanTransportConfig, robot: RobotGeometry, *,

@@ -12,7 +12,8 @@ unknown cmd ids, NaN floats) are counted and ignored.
 
 `main` is the process (``python -m hil_sim.can_node``): it optionally serves the bus
 itself (`hil_sim.socketcand_server`, default when the interface is socketcand and no
-external server is named), connects with python-can like any other client, publishes
+external server is named), connects with python-can like any other client
+(`drivers.can_bus.make_bus`, as the controller's driver does), publishes
 bearing frames of a seeded landmark world over UDP (`drivers.bearing_udp`) at
 ``bearing_rate``, records the bus with python-can's own writers (``--record-can
 FILE.log|.asc|.blf``; every frame stamped when the node received or sent it, so the log
@@ -48,8 +49,8 @@ from pydantic import BaseModel, Field, ValidationError
 
 from drivers import cansimple as cs
 from drivers.bearing_udp import BearingUdpSender
+from drivers.can_bus import make_bus
 from drivers.config import CanTransportConfig
-from drivers.odrive_can import make_bus
 from firmware_py.core.clock import MAX_TIME_SCALE, ScaledClock, TimeScale
 from firmware_py.core.kinematics import body_velocity
 from firmware_py.core.robot import RobotConfig
