@@ -4,6 +4,8 @@ reading a configuration loads neither python-can, cantools, pymavlink nor OpenCV
 * `CanTransportConfig`: section ``transport.can`` (`drivers.odrive_can`);
 * `MavlinkTransportConfig`: section ``transport.mavlink`` (`drivers.mavlink_rover`);
 * `BearingUdpConfig`: section ``transport.bearing_udp`` (`drivers.bearing_udp`);
+* `CanTransport`, `MavlinkTransport`: the ``transport`` section of kind ``can`` and
+  ``mavlink`` (the transport registry's, `firmware_py.app.transports`);
 * `CaptureConfig`: section ``capture`` (`drivers.camera`).
 """
 
@@ -268,6 +270,43 @@ class BearingUdpConfig(BaseModel):
     def auth_key(self) -> bytes | None:
         """The key read from ``auth_key_file`` (None: no authentication)."""
         return self._auth_key
+
+
+# ------------------------------------------------------------- transport sections
+class CanTransport(BaseModel):
+    """The ``transport`` section of kind ``can`` (transport registry,
+    `firmware_py.app.transports`): an ODrive CANSimple base over CAN, ``can`` the
+    driver's section (`CanTransportConfig`, `drivers.odrive_can`); bearing frames arrive
+    over UDP (``bearing_udp``: `BearingUdpConfig`, `drivers.bearing_udp`).
+
+    hil:  the peer is the HIL simulator (`tt1d hil`): allows ``loop.time_scale`` (the
+          simulator runs its plant at the same scale) and a target view taken from the
+          simulator at start-up. Never set it on a real robot.
+    seed: seeds the estimator's RANSAC (None: from the OS, the field default).
+    """
+
+    model_config = STRICT
+
+    kind: Literal["can"]
+    can: CanTransportConfig = CanTransportConfig()
+    bearing_udp: BearingUdpConfig = BearingUdpConfig()
+    hil: bool = False
+    seed: int | None = Field(default=None, ge=0)
+
+
+class MavlinkTransport(BaseModel):
+    """The ``transport`` section of kind ``mavlink``: an ArduPilot Rover over MAVLink,
+    ``mavlink`` the driver's section (`MavlinkTransportConfig`, `drivers.mavlink_rover`);
+    bearing frames arrive over UDP (``bearing_udp``); ``hil`` and ``seed`` as in
+    `CanTransport`."""
+
+    model_config = STRICT
+
+    kind: Literal["mavlink"]
+    mavlink: MavlinkTransportConfig = MavlinkTransportConfig()
+    bearing_udp: BearingUdpConfig = BearingUdpConfig()
+    hil: bool = False
+    seed: int | None = Field(default=None, ge=0)
 
 
 class CaptureConfig(BaseModel):

@@ -44,6 +44,11 @@ from hil_sim.odrive_axis import AxisConfig
 
 #: The bundled scenario files (package data, ``firmware_py.data``).
 SCENARIO_DIR = data_file("scenarios")
+#: The transport kinds whose far side the HIL simulator plays, and the process that
+#: plays it (``python -m MODULE``): a scenario's ``transport`` is one of them. Each is
+#: a kind of the transport registry (`firmware_py.app.transports`, whose `hil_kinds`
+#: are these; `tests/test_transports.py`).
+SIMULATORS: dict[str, str] = {"can": "hil_sim.can_node", "mavlink": "hil_sim.mavlink_vehicle"}
 #: Highest time scale of ``camera: rendered``: render + front end take 25-80 ms of wall
 #: time per frame on their own thread (docs/hil.md), i.e. frames up to 0.2 simulated s
 #: old at scale 2, against the loop's max_frame_age.
@@ -83,7 +88,8 @@ class Scenario(BaseModel):
     """One HIL run (see the module docstring).
 
     name:              label in the run record.
-    transport:         ``can`` (ODrive CANSimple node) or ``mavlink`` (ArduPilot Rover).
+    transport:         the transport whose far side the simulator plays (`SIMULATORS`):
+                       ``can`` (ODrive CANSimple node) or ``mavlink`` (ArduPilot Rover).
     initial:           start pose (x m, z m, phi deg); the target is the origin, heading 0.
     seed:              seeds the world, the sensor, the encoder noise and the estimator.
     world, sensor:     the landmark world and the bearing sensor (hil_sim.world/sensor).
@@ -119,7 +125,7 @@ class Scenario(BaseModel):
     model_config = STRICT
 
     name: str = "room"
-    transport: Literal["can", "mavlink"] = "can"
+    transport: Literal[tuple(SIMULATORS)] = "can"
     initial: StartPose = (-0.55, -1.35, -35.0)
     seed: int = Field(default=0, ge=0, le=2**32 - 1)
     world: WorldConfig = ROOM_SCENE

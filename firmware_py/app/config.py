@@ -8,8 +8,9 @@ controller     `firmware_py.core.control.ControllerConfig`
 estimation     `firmware_py.core.tensor.EstimationConfig`
 loop           `firmware_py.runtime.loop.LoopConfig` (rate, staleness)
 supervisor     `firmware_py.runtime.supervisor.SupervisorConfig`
-transport      one of `SimTransport` (kind: sim), `CanTransport` (kind: can),
-               `MavlinkTransport` (kind: mavlink), chosen by ``kind``
+transport      the section of one transport kind, chosen by ``kind``: the transport
+               registry's (`firmware_py.app.transports`: `SimTransport` below for
+               ``sim``, `drivers.config.CanTransport`, `drivers.config.MavlinkTransport`)
 target         `TargetConfig` (the taught target view)
 logging        `LoggingConfig` (run records, log level, lock file)
 camera, vision, capture, render, scene
@@ -26,16 +27,12 @@ cross-section inconsistencies. ``tt1d`` exits with code 2 on any of them.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal, Union
+from typing import Literal
 
 from pydantic import BaseModel, Field
 
-from drivers.config import (
-    BearingUdpConfig,
-    CanTransportConfig,
-    CaptureConfig,
-    MavlinkTransportConfig,
-)
+from drivers.config import CaptureConfig
+from firmware_py.app import transports
 from firmware_py.core.control import ControllerConfig
 from firmware_py.core.robot import RobotConfig
 from firmware_py.core.schema import STRICT, ConfigError, SafePath, parse_yaml, read_yaml, validate
@@ -88,43 +85,10 @@ class SimTransport(BaseModel):
     arm_polls: int = Field(default=3, ge=1, le=10_000)
 
 
-class CanTransport(BaseModel):
-    """ODrive CANSimple base over CAN (`kind: can`): ``can`` is the driver's section
-    (`drivers.odrive_can.CanTransportConfig`); bearing frames arrive over UDP
-    (``bearing_udp``: `drivers.bearing_udp.BearingUdpConfig`).
-
-    hil:  the peer is the HIL simulator (`tt1d hil`): allows ``loop.time_scale`` (the
-          simulator runs its plant at the same scale) and a target view taken from the
-          simulator at start-up. Never set it on a real robot.
-    seed: seeds the estimator's RANSAC (None: from the OS, the field default).
-    """
-
-    model_config = STRICT
-
-    kind: Literal["can"]
-    can: CanTransportConfig = CanTransportConfig()
-    bearing_udp: BearingUdpConfig = BearingUdpConfig()
-    hil: bool = False
-    seed: int | None = Field(default=None, ge=0)
-
-
-class MavlinkTransport(BaseModel):
-    """ArduPilot Rover over MAVLink (`kind: mavlink`): ``mavlink`` is the driver's section
-    (`drivers.mavlink_rover.MavlinkTransportConfig`); bearing frames arrive over UDP
-    (``bearing_udp``); ``hil`` and ``seed`` as in `CanTransport`."""
-
-    model_config = STRICT
-
-    kind: Literal["mavlink"]
-    mavlink: MavlinkTransportConfig = MavlinkTransportConfig()
-    bearing_udp: BearingUdpConfig = BearingUdpConfig()
-    hil: bool = False
-    seed: int | None = Field(default=None, ge=0)
-
-
-TransportConfig = Annotated[Union[SimTransport, CanTransport, MavlinkTransport],
-                            Field(discriminator="kind")]
-TRANSPORT_KINDS = ("sim", "can", "mavlink")
+# The `transport` section: one model per kind of the transport registry
+# (`firmware_py.app.transports`; SimTransport above is its "sim" entry, so it is defined
+# before the union is built from the registry here).
+TransportConfig = transports.config_union()
 
 
 class TargetConfig(BaseModel):
@@ -189,7 +153,7 @@ def cross_check(cfg: Tt1dConfig) -> list[str]:
     """Consistency between sections (each problem names the keys involved)."""
     problems = []
     sim = cfg.transport.kind == "sim"
-    hil = not sim and cfg.transport.hil
+    hil = not sim and getattr(cfg.transport, "hil", False)
     if cfg.loop.time_scale != 1.0 and not (sim or hil):
         problems.append(f"loop.time_scale: only the sim transport can run faster or slower "
                         f"than real time (got {cfg.loop.time_scale:g} with transport.kind "

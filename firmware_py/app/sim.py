@@ -38,6 +38,7 @@ from firmware_py.app.hil.simulator_command import (
     kernel_can_unavailable,
     simulator_command,
 )
+from firmware_py.app.transports import hil_kinds
 from firmware_py.app.usage import UsageError
 from firmware_py.core.clock import MAX_TIME_SCALE
 from hil_sim.cli_args import (
@@ -179,7 +180,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("sim", help="the HIL simulator alone, for external tools",
                               description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--transport", choices=("can", "mavlink"), default=None,
+    p.add_argument("--transport", choices=hil_kinds(), default=None,
                    help="ODrive CAN node (default) or ArduPilot Rover over MAVLink")
     p.add_argument("--scenario", metavar="FILE",
                    help="scenario YAML file, or the name of a bundled scenario ("

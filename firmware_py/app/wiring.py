@@ -5,7 +5,7 @@ rendered-camera loop from a validated configuration (`firmware_py.app.config.Tt1
 the tests; nothing else assembles estimator + controller + supervisor + driver + source
 + record.
 
-Transports (`build_transport`):
+Transports (`build_transport`, through the transport registry `firmware_py.app.transports`):
 
 * ``sim``: the in-process simulator: a `drivers.fakes.FakeBase` integrating a
   `hil_sim.plant.Unicycle`, a `drivers.fakes.SensorBearingSource` over a
@@ -15,7 +15,8 @@ Transports (`build_transport`):
 * ``can``: `drivers.odrive_can.OdriveCanDriver` (geometry from the robot section);
   ``mavlink``: `drivers.mavlink_rover.MavlinkRoverDriver`; both receive bearing frames
   with `drivers.bearing_udp.BearingUdpSource` (from the HIL simulator or a vision
-  process) and need the taught ``target.view_file``.
+  process) and need the taught ``target.view_file`` (built in
+  `firmware_py.app.field_transports`).
 
 In simulation all randomness comes from ``transport.seed`` (numpy SeedSequence spawned
 per stream); field runs seed the estimator from the OS unless ``transport.seed`` is set
@@ -34,13 +35,13 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.bearing_udp import BearingUdpSource
+from firmware_py.app import transports
 from firmware_py.app.config import Tt1dConfig, resolved
 from firmware_py.core.clock import Clock, MonotonicClock, ScaledClock
 from firmware_py.core.control import HomingController
 from firmware_py.core.estimator import Estimator, MetricEstimator, OnlineEstimator
 from firmware_py.core.frames import BearingFrame
-from firmware_py.core.ports import BaseDriver, BearingSource, DriverError
+from firmware_py.core.ports import BaseDriver, BearingSource
 from firmware_py.core.schema import ConfigError
 from firmware_py.core.views import REFERENCE_FRAMES, average_frames
 from firmware_py.runtime.loop import CycleResult, FirmwareLoop
@@ -92,33 +93,11 @@ def target_view(cfg: Tt1dConfig) -> BearingFrame | None:
 
 
 def build_transport(cfg: Tt1dConfig, clock: Clock) -> Transport:
-    """Build the transport of a validated configuration on `clock`. Only the configured
-    transport's modules are imported: a robot on CAN loads neither pymavlink nor the
+    """Build the transport of a validated configuration on `clock`, with the builder the
+    transport registry names for its kind (`firmware_py.app.transports`). Only that
+    builder's modules are imported: a robot on CAN loads neither pymavlink nor the
     simulator, the in-process simulator no protocol library."""
-    t = cfg.transport
-    target = target_view(cfg)
-    if t.kind == "sim":
-        return _build_sim(cfg, clock, target)
-    if t.kind in ("can", "mavlink"):
-        if target is None:
-            how = (" (`tt1d hil` sets it to the view the simulator measures)" if t.hil
-                   else "")
-            raise DriverError(f"transport {t.kind!r} needs target.view_file{how}")
-        if t.kind == "can":
-            from drivers.odrive_can import OdriveCanDriver
-            driver = OdriveCanDriver(t.can, cfg.robot)
-        else:
-            from drivers.mavlink_rover import MavlinkRoverDriver
-            driver = MavlinkRoverDriver(t.mavlink)
-        try:
-            source = BearingUdpSource(t.bearing_udp, clock=clock.now)
-        except OSError as exc:
-            raise DriverError(f"cannot listen for bearing frames on {t.bearing_udp.host}:"
-                              f"{t.bearing_udp.port}: {exc}") from None
-        seed = np.random.SeedSequence(t.seed).spawn(1)[0]  # t.seed None: OS entropy
-        return Transport(driver=driver, source=source, target=target,
-                         rng=np.random.default_rng(seed))
-    raise DriverError(f"unknown transport kind {t.kind!r}")  # pragma: no cover - validated
+    return transports.builder(cfg.transport.kind)(cfg, clock, target_view(cfg))
 
 
 def _build_sim(cfg: Tt1dConfig, clock: Clock, target: BearingFrame | None) -> Transport:

@@ -30,6 +30,7 @@ from pydantic import (
 )
 
 from firmware_py.app.campaign.poses import MAX_RUNS, Poses, unique
+from firmware_py.app.transports import hil_kinds
 from firmware_py.core.clock import TimeScale
 from firmware_py.core.control import ControllerConfig
 from firmware_py.core.schema import STRICT, ConfigError, read_yaml, validate
@@ -113,7 +114,9 @@ class Success(BaseModel):
 class HilSettings(BaseModel):
     """``transport: hil``: each run is a `tt1d hil` run (two processes, real time).
 
-    link:        ``can`` (ODrive CANSimple node on socketcand) or ``mavlink`` (Rover).
+    link:        the transport of the runs, a kind the HIL simulator plays
+                 (`firmware_py.app.transports.hil_kinds`: ``can``, the ODrive CANSimple
+                 node on socketcand, or ``mavlink``, the Rover).
     time_scale:  simulated seconds per wall second (both processes).
     camera:      ``bearings`` (the simulator's bearing sensor) or ``rendered`` (images of
                  the scenario's scene at the true pose, `tt1d hil --camera rendered`;
@@ -122,7 +125,7 @@ class HilSettings(BaseModel):
 
     model_config = STRICT
 
-    link: Literal["can", "mavlink"] = "can"
+    link: Literal[hil_kinds()] = "can"
     time_scale: TimeScale = 3.0
     camera: Literal["bearings", "rendered"] = "bearings"
 

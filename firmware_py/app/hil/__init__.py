@@ -50,6 +50,7 @@ from firmware_py.app.hil.result import format_result
 from firmware_py.app.hil.run import run_hil
 from firmware_py.app.live import add_live_argument
 from firmware_py.app.run import setup_logging
+from firmware_py.app.transports import hil_kinds
 from firmware_py.app.usage import UsageError
 from firmware_py.core.clock import MAX_TIME_SCALE
 from firmware_py.runtime.records import finite_json
@@ -89,7 +90,7 @@ def register(subparsers) -> None:
     p.add_argument("--scenario", metavar="FILE",
                    help="scenario YAML file, or the name of a bundled scenario ("
                         f"{', '.join(bundled_scenarios())})")
-    p.add_argument("--transport", choices=("can", "mavlink"), default=None)
+    p.add_argument("--transport", choices=hil_kinds(), default=None)
     p.add_argument("--initial", type=pose_deg, metavar="X,Z,PHI_DEG",
                    help="start pose (m, m, deg); the target is the origin, heading 0")
     p.add_argument("--landmarks", type=int, metavar="N")

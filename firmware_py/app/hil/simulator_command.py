@@ -16,7 +16,7 @@ from pathlib import Path
 import yaml
 
 from firmware_py.core.clock import ScaledClock
-from hil_sim.scenario import node_config
+from hil_sim.scenario import SIMULATORS, node_config
 
 STATUS_PERIOD_WALL = 0.5  # wall s between status events (progress display: 2 per wall s)
 LIFETIME_SLACK = 30.0     # wall s the simulator outlives the harness's own wall limit
@@ -43,7 +43,8 @@ class SimEndpoints:
 def simulator_command(sc, workdir: Path, *, robot: dict, can: dict, endpoints: SimEndpoints,
                       status_rate: float = 0.0, duration: float | None = None,
                       record: str | None = None) -> list[str]:
-    """Command line (after ``python -m``) of the simulator of scenario ``sc``: the CAN node
+    """Command line (after ``python -m``) of the simulator of scenario ``sc``
+    (`hil_sim.scenario.SIMULATORS`): the CAN node
     (with the controller's ``robot`` and ``can`` sections, so geometry, wheel directions
     and node ids agree) or the MAVLink vehicle; its files go to ``workdir``.
     ``status_rate`` (Hz) and ``duration`` (s, None: until SIGTERM) are simulated."""
@@ -60,7 +61,7 @@ def simulator_command(sc, workdir: Path, *, robot: dict, can: dict, endpoints: S
             node["node"]["bearing_host"] = bearings[0]
         node_yaml = workdir / "node.yaml"
         node_yaml.write_text(yaml.safe_dump(node, sort_keys=False))
-        args = ["hil_sim.can_node", "--config", str(node_yaml), *view,
+        args = [SIMULATORS["can"], "--config", str(node_yaml), *view,
                 "--truth-log", str(workdir / "truth.csv"), *timing, *truth]
         if sc.can_interface == "socketcand":
             args += ["--serve", "--port", str(endpoints.can_port)]
@@ -72,7 +73,7 @@ def simulator_command(sc, workdir: Path, *, robot: dict, can: dict, endpoints: S
     scen = workdir / "vehicle-scenario.yaml"
     scen.write_text(yaml.safe_dump(sc.resolved(), sort_keys=False))
     out = [] if bearings is None else ["--bearings-out", f"{bearings[0]}:{bearings[1]}"]
-    args = ["hil_sim.mavlink_vehicle", "--connection", endpoints.mavlink,
+    args = [SIMULATORS["mavlink"], "--connection", endpoints.mavlink,
             "--scenario", str(scen), *out, *truth, *view, *timing]
     if record:
         args += ["--record-mavlink", record]
