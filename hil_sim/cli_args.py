@@ -1,16 +1,24 @@
 """Command-line argument types shared by the simulator processes (`hil_sim.can_node`,
 `hil_sim.mavlink_vehicle`) and the `tt1d` commands (``simulate``, ``paper-table``,
-``hil``).
+``hil``, ``sim``).
 
 Each is an argparse ``type=``: it returns the parsed value or raises `BadArgument`, which
 argparse reports as ``argument --x: <message>`` (exit 2) and which is also a ValueError
-for callers outside argparse.
+for callers outside argparse. `field_type` makes one from a field of a pydantic model,
+so that a flag is checked exactly as the same key in a file is, with the same message.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import typing
+from collections.abc import Callable
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, TypeAdapter, ValidationError
+
+from firmware_py.core.schema import error_message
 
 #: Hosts of the loopback interface accepted by `loopback_address`.
 LOOPBACK = ("127.0.0.1", "localhost")
@@ -147,3 +155,51 @@ def key_file(text: str) -> bytes:
         return read_key_file(text)
     except KeyFileError as exc:
         raise BadArgument(str(exc)) from None
+
+
+# ----------------------------------------------------------------------------- models
+def model_field(model: type[BaseModel], key: str):
+    """(the model owning the field, its `FieldInfo`) of the dotted ``key`` of ``model``
+    (``"sensor.noise_deg"``: the field ``noise_deg`` of the ``sensor`` section); KeyError
+    when there is no such field."""
+    owner = model
+    *sections, name = key.split(".")
+    for part in sections:
+        members = [a for a in (typing.get_args(owner.model_fields[part].annotation)
+                               or (owner.model_fields[part].annotation,))
+                   if isinstance(a, type) and issubclass(a, BaseModel)]
+        if len(members) != 1:
+            raise KeyError(f"{key}: {part} is not a section")
+        owner = members[0]
+    return owner, owner.model_fields[name]
+
+
+def field_choices(model: type[BaseModel], key: str) -> tuple | None:
+    """The values of a ``Literal`` field (None: any value of its type)."""
+    _, info = model_field(model, key)
+    ann = info.annotation
+    return typing.get_args(ann) if typing.get_origin(ann) is Literal else None
+
+
+def field_type(model: type[BaseModel], key: str,
+               parse: Callable[[str], object] | None = None) -> Callable[[str], object]:
+    """An argparse ``type=`` for the field ``key`` of ``model`` (dotted for a section's
+    field): ``parse`` turns the text into a value (default: the text, converted by
+    pydantic as a YAML string would be), then the field's type and constraints (the
+    owning model's config: finite numbers, bounded strings) check it. A refused value is
+    a `BadArgument` with the model's message, ``key: message (got TEXT)``; the checks of
+    the model as a whole (between fields) are left to validating the model."""
+    owner, info = model_field(model, key)
+    adapter = TypeAdapter(Annotated[(info.annotation, info)], config=owner.model_config)
+
+    def check(text: str):
+        value = parse(text) if parse is not None else text
+        try:
+            return adapter.validate_python(value)
+        except ValidationError as exc:
+            err = exc.errors(include_url=False)[0]
+            where = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in err["loc"])
+            raise BadArgument(f"{key}{where}: {error_message(err)} (got {text})") from None
+
+    check.__name__ = key.rsplit(".", 1)[-1]   # argparse names the type in some messages
+    return check

@@ -52,6 +52,13 @@ class HilRunner:
         self.groups: list[int] = []
 
     def __call__(self, *args: str, timeout: float = RUN_TIMEOUT):
+        code, out, err = self.raw(*args, timeout=timeout)
+        lines = [ln for ln in out.splitlines() if ln.strip()]
+        assert len(lines) == 1, f"expected one JSON object on stdout, got {out!r}\n{err[-3000:]}"
+        return code, json.loads(lines[0]), err
+
+    def raw(self, *args: str, timeout: float = RUN_TIMEOUT) -> tuple[int, str, str]:
+        """(exit code, stdout, stderr) of the run."""
         cmd = [sys.executable, "-m", "firmware_py.app.cli", "hil", "--json",
                "--run-root", str(self.tmp / "runs"), "--time-scale", str(TIME_SCALE),
                "--max-wall-time", str(timeout - 10.0), *args]
@@ -66,9 +73,7 @@ class HilRunner:
             out, err = p.communicate(timeout=10)
             raise AssertionError(f"tt1d hil did not finish within {timeout} s; stderr:\n"
                                  f"{err[-3000:]}") from None
-        lines = [ln for ln in out.splitlines() if ln.strip()]
-        assert len(lines) == 1, f"expected one JSON object on stdout, got {out!r}\n{err[-3000:]}"
-        return p.returncode, json.loads(lines[0]), err
+        return p.returncode, out, err
 
     def kill(self):
         for pgid in self.groups:
@@ -253,8 +258,13 @@ def test_bad_scenario_and_flags_exit_2_and_start_nothing(hil, tmp_path):
     assert not (tmp_path / "runs").exists()
     code, s, err = hil("--transport", "can", "--refuse-mode", timeout=30)
     assert code == 2 and "MAVLink faults" in err
-    code, s, err = hil("--outlier-ratio", "1.5", timeout=30)
-    assert code == 2 and "sensor.outlier_ratio" in err
+    # a value out of its key's range is refused when the flags are parsed (argparse:
+    # usage on stderr, nothing on stdout), with the key's message
+    code, out, err = hil.raw("--outlier-ratio", "1.5", timeout=30)
+    assert code == 2 and out == "", (out, err)
+    assert ("argument --outlier-ratio: sensor.outlier_ratio: input should be less than 1 "
+            "(got 1.5)") in err
+    assert not (tmp_path / "runs").exists()
 
 
 def test_bus_lost_fault_is_one_readable_line_without_python_cans_traceback():

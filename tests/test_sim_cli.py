@@ -103,13 +103,26 @@ def test_sim_and_hil_build_the_simulator_through_the_same_command(tmp_path):
 @pytest.mark.parametrize("argv, why", [
     (["--transport", "can", "--connection", "udpout:127.0.0.1:9"], "MAVLink flags"),
     (["--transport", "mavlink", "--port", "5"], "socketcand port"),
-    (["--time-scale", "1000"], "time_scale"),
 ])
 def test_inconsistent_flags_are_usage_errors(argv, why, tmp_path):
+    """(A value out of its key's range, ``--time-scale 1000``, is refused by argparse:
+    tests/test_scenario_flags.py.)"""
     from firmware_py.app.usage import UsageError
     args = parse(*argv)
     with pytest.raises(UsageError, match=why):
         sim.command_line(args, sim.build_scenario(args), tmp_path)
+
+
+def test_flags_inconsistent_with_the_scenario_file_are_usage_errors(tmp_path):
+    from firmware_py.app.usage import UsageError
+    scenario = tmp_path / "rendered.yaml"
+    scenario.write_text("camera: rendered\ntime_scale: 2\n")
+    with pytest.raises(UsageError, match="camera: rendered runs at time_scale <= 2"):
+        sim.build_scenario(parse("--scenario", str(scenario), "--time-scale", "5"))
+    with pytest.raises(UsageError, match="MAVLink faults"):
+        (tmp_path / "refuse.yaml").write_text("transport: mavlink\ninject: {refuse_arm: true}\n")
+        sim.build_scenario(parse("--scenario", str(tmp_path / "refuse.yaml"),
+                                 "--transport", "can"))
 
 
 # ----------------------------------------------------------------------------- processes

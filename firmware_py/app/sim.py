@@ -33,26 +33,15 @@ from firmware_py.app.hil.controller_config import (
     validate_controller_config,
 )
 from firmware_py.app.hil.processes import EXIT_TIMEOUT, READY_TIMEOUT, SimulatorProcess
+from firmware_py.app.hil.scenario_flags import SCENE_FLAGS, add_scenario_flags, scenario_of
 from firmware_py.app.hil.simulator_command import (
     SimEndpoints,
     kernel_can_unavailable,
     simulator_command,
 )
-from firmware_py.app.transports import hil_kinds
 from firmware_py.app.usage import UsageError
-from firmware_py.core.clock import MAX_TIME_SCALE
-from hil_sim.cli_args import (
-    count,
-    geodetic,
-    host_port,
-    integer,
-    non_negative,
-    pose_deg,
-    positive,
-    ratio,
-    seed,
-)
-from hil_sim.scenario import Scenario, ScenarioError, bundled_scenarios, load_scenario
+from hil_sim.cli_args import geodetic, host_port, integer
+from hil_sim.scenario import Scenario, ScenarioError
 
 SOCKETCAND_PORT = 29536               # socketcand's own default port
 MAVLINK_CONNECTION = "udpout:127.0.0.1:14550"   # where QGroundControl and MAVProxy listen
@@ -62,13 +51,7 @@ FOREVER = 1e9                         # simulated s: the vehicle's --duration (u
 def build_scenario(args) -> Scenario:
     """The scenario of the flags (over ``--scenario``); raises UsageError."""
     try:
-        sc = load_scenario(args.scenario) if args.scenario else Scenario()
-        return sc.with_overrides(**{
-            "transport": args.transport, "initial": args.initial, "seed": args.seed,
-            "world.landmarks": args.landmarks, "sensor.noise_deg": args.noise_deg,
-            "sensor.outlier_ratio": args.outlier_ratio, "time_scale": args.time_scale,
-            "bearing_rate": args.bearing_rate, "can_interface": args.can_interface,
-            "can_channel": args.can_channel})
+        return scenario_of(args, SCENE_FLAGS)
     except ScenarioError as exc:
         raise UsageError(str(exc)) from None
 
@@ -180,16 +163,9 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("sim", help="the HIL simulator alone, for external tools",
                               description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--transport", choices=hil_kinds(), default=None,
-                   help="ODrive CAN node (default) or ArduPilot Rover over MAVLink")
-    p.add_argument("--scenario", metavar="FILE",
-                   help="scenario YAML file, or the name of a bundled scenario ("
-                        f"{', '.join(bundled_scenarios())})")
+    add_scenario_flags(p, SCENE_FLAGS)
     p.add_argument("--port", type=_can_port, metavar="PORT",
                    help=f"CAN: socketcand port on 127.0.0.1 (default {SOCKETCAND_PORT}; 0: any)")
-    p.add_argument("--can-interface", choices=("socketcand", "socketcan"), default=None,
-                   help="CAN: serve socketcand on 127.0.0.1, or join kernel SocketCAN")
-    p.add_argument("--can-channel", metavar="CH", help="CAN: e.g. vcan0")
     p.add_argument("--connection", metavar="CONN",
                    help=f"MAVLink: the vehicle's pymavlink connection string (default "
                         f"{MAVLINK_CONNECTION})")
@@ -199,16 +175,6 @@ def register(subparsers) -> None:
     p.add_argument("--home", type=geodetic, metavar="LAT,LON,ALT",
                    help="MAVLink: WGS-84 home at the target, deg, deg, m (default ArduPilot "
                         "SITL's)")
-    p.add_argument("--initial", type=pose_deg, metavar="X,Z,PHI_DEG",
-                   help="start pose (m, m, deg); the target is the origin, heading 0")
-    p.add_argument("--landmarks", type=count, metavar="N")
-    p.add_argument("--noise-deg", type=non_negative, metavar="DEG",
-                   help="bearing noise (std), deg")
-    p.add_argument("--outlier-ratio", type=ratio, metavar="R", help="wrong matches, [0, 1)")
-    p.add_argument("--seed", type=seed)
-    p.add_argument("--time-scale", type=positive, metavar="S",
-                   help=f"simulated seconds per wall second (at most {MAX_TIME_SCALE:g})")
-    p.add_argument("--bearing-rate", type=positive, metavar="HZ")
     p.add_argument("--bearings-to", type=host_port, metavar="HOST:PORT",
                    help="send bearing frames (drivers.bearing_udp) there")
     p.add_argument("--target-view", metavar="FILE",

@@ -343,12 +343,17 @@ def _one_of(path: str, annotation, *errors) -> str:
     return f"{path}: must be {names} (got {_short(errors[0].get('input'))})"
 
 
-def _message(path: str, err) -> str:
+def error_message(err) -> str:
+    """The text of one pydantic error (an item of ``ValidationError.errors()``) as every
+    tt1d message shows it: without pydantic's "Value error, " prefix, lower case first."""
     msg = err["msg"]
     for prefix in ("Value error, ", "Assertion failed, "):
         msg = msg[len(prefix):] if msg.startswith(prefix) else msg
-    msg = msg[0].lower() + msg[1:] if msg else msg
-    return f"{path}: {msg} (got {_short(err.get('input'))})"
+    return msg[0].lower() + msg[1:] if msg else msg
+
+
+def _message(path: str, err) -> str:
+    return f"{path}: {error_message(err)} (got {_short(err.get('input'))})"
 
 
 M = typing.TypeVar("M", bound=BaseModel)

@@ -48,14 +48,11 @@ import sys
 
 from firmware_py.app.hil.result import format_result
 from firmware_py.app.hil.run import run_hil
+from firmware_py.app.hil.scenario_flags import RUN_FLAGS, SCENE_FLAGS, add_scenario_flags
 from firmware_py.app.live import add_live_argument
 from firmware_py.app.run import setup_logging
-from firmware_py.app.transports import hil_kinds
 from firmware_py.app.usage import UsageError
-from firmware_py.core.clock import MAX_TIME_SCALE
 from firmware_py.runtime.records import finite_json
-from hil_sim.cli_args import pose_deg
-from hil_sim.scenario import bundled_scenarios
 
 
 def hil_main(args) -> int:
@@ -87,44 +84,12 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("hil", help="closed-loop HIL homing against a simulator process",
                               description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenario", metavar="FILE",
-                   help="scenario YAML file, or the name of a bundled scenario ("
-                        f"{', '.join(bundled_scenarios())})")
-    p.add_argument("--transport", choices=hil_kinds(), default=None)
-    p.add_argument("--initial", type=pose_deg, metavar="X,Z,PHI_DEG",
-                   help="start pose (m, m, deg); the target is the origin, heading 0")
-    p.add_argument("--landmarks", type=int, metavar="N")
-    p.add_argument("--noise-deg", type=float, metavar="DEG", help="bearing noise (std), deg")
-    p.add_argument("--outlier-ratio", type=float, metavar="R", help="wrong matches, [0, 1)")
-    p.add_argument("--dropout-ratio", type=float, metavar="R", help="missing features, [0, 1)")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--time-scale", type=float, metavar="S",
-                   help=f"simulated seconds per wall second (both processes; at most "
-                        f"{MAX_TIME_SCALE:g})")
-    p.add_argument("--bearing-rate", type=float, metavar="HZ")
-    p.add_argument("--can-interface", choices=("socketcand", "socketcan"), default=None,
-                   help="socketcand served by the node on 127.0.0.1, or kernel SocketCAN")
-    p.add_argument("--can-channel", metavar="CH", help="e.g. vcan0")
+    add_scenario_flags(p, SCENE_FLAGS + RUN_FLAGS)
     p.add_argument("--config", metavar="FILE",
                    help="controller-side tt1d YAML (default: the bundled hil-<transport>.yaml)")
     p.add_argument("--run-root", metavar="DIR", help="where the run record goes")
     p.add_argument("--record", metavar="FILE",
                    help="record the bus in the simulator: .log/.asc/.blf (CAN) or .tlog")
-    p.add_argument("--max-wall-time", type=float, metavar="S")
-    p.add_argument("--kill-simulator-at", type=float, metavar="T",
-                   help="fault injection: SIGKILL the simulator at loop time T s")
-    p.add_argument("--stop-heartbeats-at", type=float, metavar="T",
-                   help="fault injection (CAN): the node stops its heartbeats at T s")
-    p.add_argument("--refuse-mode", action="store_true",
-                   help="fault injection (MAVLink): the vehicle denies GUIDED")
-    p.add_argument("--refuse-arm", action="store_true",
-                   help="fault injection (MAVLink): arming fails")
-    p.add_argument("--mavproxy", action="store_true",
-                   help="route the MAVLink link through MAVProxy (vehicle -> MAVProxy -> "
-                        "controller; needs MAVProxy installed)")
-    p.add_argument("--camera", choices=("bearings", "rendered"), default=None,
-                   help="bearings from the simulator's sensor, or images rendered at the "
-                        "simulator's true pose through the vision front end")
     p.add_argument("--json", action="store_true", help="print one JSON object at the end")
     add_live_argument(p)
     p.set_defaults(func=hil_main)

@@ -52,6 +52,7 @@ from firmware_py.app.hil.processes import (
     free_udp_port,
 )
 from firmware_py.app.hil.result import final_truth, loop_summary, verdict
+from firmware_py.app.hil.scenario_flags import RUN_FLAGS, SCENE_FLAGS, scenario_of
 from firmware_py.app.hil.simulator_command import kernel_can_unavailable, simulator_args
 from firmware_py.app.live import LiveError, start_live
 from firmware_py.app.output_paths import check_output_dir, check_output_file
@@ -59,7 +60,7 @@ from firmware_py.app.rendered import build_rendered_source
 from firmware_py.app.usage import UsageError
 from firmware_py.app.wiring import build_loop, make_clock
 from firmware_py.core.clock import ScaledClock
-from hil_sim.scenario import Scenario, ScenarioError, load_scenario
+from hil_sim.scenario import ScenarioError
 from hil_sim.truth_udp import TruthPoseReceiver
 
 log = logging.getLogger("tt1d.hil")
@@ -87,26 +88,11 @@ def encode_jpeg(image: np.ndarray) -> bytes:
 
 def build_scenario(args):
     """The scenario of the command line: ``--scenario FILE`` (or the defaults) with the
-    flags on top. Raises UsageError."""
+    flags on top (`scenario_flags`; a start pose of its own names it ``custom``). Raises
+    UsageError."""
     try:
-        sc = load_scenario(args.scenario) if args.scenario else Scenario()
-        overrides = {
-            "transport": args.transport, "initial": args.initial, "seed": args.seed,
-            "world.landmarks": args.landmarks, "sensor.noise_deg": args.noise_deg,
-            "sensor.outlier_ratio": args.outlier_ratio,
-            "sensor.dropout_ratio": args.dropout_ratio, "time_scale": args.time_scale,
-            "bearing_rate": args.bearing_rate, "can_interface": args.can_interface,
-            "can_channel": args.can_channel, "max_wall_time": args.max_wall_time,
-            "inject.kill_simulator_at": args.kill_simulator_at,
-            "inject.stop_heartbeats_at": args.stop_heartbeats_at,
-            "inject.refuse_mode": True if args.refuse_mode else None,
-            "inject.refuse_arm": True if args.refuse_arm else None,
-            "mavproxy": True if args.mavproxy else None,
-            "camera": args.camera,
-        }
-        if args.initial is not None:
-            overrides["name"] = "custom"
-        return sc.with_overrides(**overrides)
+        extra = {"name": "custom"} if args.initial is not None else {}
+        return scenario_of(args, SCENE_FLAGS + RUN_FLAGS, **extra)
     except ScenarioError as exc:
         raise UsageError(str(exc)) from None
 
