@@ -21,7 +21,6 @@ a scenario (``inject.*_at``, ``settle_time``) is simulated time, except
 from __future__ import annotations
 
 import math
-from importlib.resources import as_file
 from pathlib import Path
 from typing import Literal
 
@@ -29,8 +28,8 @@ from pydantic import BaseModel, Field, model_validator
 
 from firmware_py.core.angles import wrap
 from firmware_py.core.clock import TimeScale
-from firmware_py.core.schema import STRICT, ConfigError, SafePath, read_yaml, validate
-from firmware_py.data import bundled_names, bundled_yaml, data_file
+from firmware_py.core.schema import STRICT, ConfigError, SafePath, validate
+from firmware_py.data import bundled_names, data_file, load_yaml
 from hil_sim.config import (
     ROOM_SCENE,
     PlantConfig,
@@ -205,22 +204,17 @@ def bundled_scenarios() -> list[str]:
 
 def load_scenario(path) -> Scenario:
     """A scenario YAML file -> Scenario (``controller_config`` resolved against the file's
-    directory); a bare name that is not a file (``room``) names a bundled scenario. Raises
-    ScenarioError (unreadable file, YAML syntax with line and column, duplicate or unknown
-    keys, bad values)."""
-    bundled = bundled_yaml(path, "scenarios")
-    if bundled is not None:
-        with as_file(bundled) as file:
-            return load_scenario(file)
-    p = Path(path)
-    try:
-        data = read_yaml(p)
-    except ConfigError as exc:
-        raise ScenarioError(exc.source, exc.problems) from None
-    sc = validate_scenario(data, str(p))
+    directory); a bare name that is not a file (``room``) names a bundled scenario
+    (`firmware_py.data.load_yaml`). Raises ScenarioError (unreadable file, YAML syntax
+    with line and column, duplicate or unknown keys, bad values)."""
+    return load_yaml(path, validate_scenario, folder="scenarios", error=ScenarioError,
+                     resolve=_resolve_paths)
+
+
+def _resolve_paths(sc: Scenario, directory: Path) -> Scenario:
     if sc.controller_config is not None and not Path(sc.controller_config).is_absolute():
         sc = sc.model_copy(update={
-            "controller_config": str((p.parent / sc.controller_config).resolve())})
+            "controller_config": str((directory / sc.controller_config).resolve())})
     return sc
 
 

@@ -1,5 +1,6 @@
-"""`tt1d check-config [FILE]`: validate a configuration without moving anything (no
-FILE: the embedded default that `tt1d run` loads without ``--config``).
+"""`tt1d check-config [FILE]`: validate a configuration without moving anything (FILE: a
+YAML file or the name of a bundled configuration, ``field-can``; none: the embedded
+default that `tt1d run` loads without ``--config``).
 
 Prints ``FILE: OK`` (and with ``--print`` the resolved configuration, every default
 filled in, as YAML) and exits 0; otherwise one line per problem on stderr, each naming
@@ -12,7 +13,7 @@ import sys
 
 import yaml
 
-from firmware_py.app.config import DEFAULT_CONFIG, load_config, resolved
+from firmware_py.app.config import DEFAULT_CONFIG, bundled_configs, load_config, resolved
 from firmware_py.core.schema import ConfigError
 
 
@@ -35,7 +36,8 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("check-config", help="validate a YAML configuration",
                               description=__doc__)
     p.add_argument("file", metavar="FILE", nargs="?", default=None,
-                   help="YAML configuration file (default: the embedded default)")
+                   help="YAML configuration file, or the name of a bundled one ("
+                        f"{', '.join(bundled_configs())}; default: the embedded default)")
     p.add_argument("--print", action="store_true",
                    help="print the resolved configuration (defaults filled in)")
     p.set_defaults(func=check_main)

@@ -17,7 +17,8 @@ camera, vision, capture, render, scene
                the vision engineer's sections (`tt1d teach`, rendered camera)
 =============  =================================================================
 
-`load_config(path)` returns a `Tt1dConfig` or raises `ConfigError`, whose ``problems``
+`load_config(path)` (a file, a bundled configuration's bare name, or None: the embedded
+default) returns a `Tt1dConfig` or raises `ConfigError`, whose ``problems``
 are one readable line per problem, each naming the key path (``robot.wheel_radius:
 must be > 0 (got -0.1)``): unknown keys (with the closest known key), wrong types,
 out-of-range values, duplicate keys, YAML syntax errors with line and column, and
@@ -35,9 +36,9 @@ from drivers.config import CaptureConfig
 from firmware_py.app import transports
 from firmware_py.core.control import ControllerConfig
 from firmware_py.core.robot import RobotConfig
-from firmware_py.core.schema import STRICT, ConfigError, SafePath, parse_yaml, read_yaml, validate
+from firmware_py.core.schema import STRICT, ConfigError, SafePath, validate
 from firmware_py.core.tensor import EstimationConfig
-from firmware_py.data import data_file
+from firmware_py.data import bundled_names, data_file, load_yaml
 from firmware_py.runtime.loop import LoopConfig
 from firmware_py.runtime.supervisor import SupervisorConfig
 from firmware_py.vision.camera_model import CameraConfig
@@ -185,18 +186,24 @@ def validate_config(data: dict, source: str = "<config>") -> Tt1dConfig:
     return cfg
 
 
+def bundled_configs() -> list[str]:
+    """Names of the bundled configurations (``default``, ``field-can``, ``hil-can``, ...)."""
+    return bundled_names("")
+
+
 def load_config(path=None) -> Tt1dConfig:
-    """Load and validate a YAML file (None: the embedded default, ``default.yaml`` of the
-    package data). Relative paths inside (target.view_file) are resolved against the
-    file's directory."""
-    if path is None:
-        text = data_file(DEFAULT_CONFIG).read_text(encoding="utf-8")
-        return validate_config(parse_yaml(text, f"<embedded {DEFAULT_CONFIG}>"),
-                               f"<embedded {DEFAULT_CONFIG}>")
-    p = Path(path)
-    cfg = validate_config(read_yaml(p), str(p))
+    """Load and validate a YAML file: a path, or the bare name of a bundled configuration
+    that is not a file here (``field-can``: `bundled_configs`); None: the embedded
+    default, ``default.yaml`` of the package data (`firmware_py.data.load_yaml`).
+    Relative paths inside (target.view_file) are resolved against the file's
+    directory."""
+    return load_yaml(data_file(DEFAULT_CONFIG) if path is None else path, validate_config,
+                     folder="", resolve=_resolve_paths)
+
+
+def _resolve_paths(cfg: Tt1dConfig, directory: Path) -> Tt1dConfig:
     if cfg.target.view_file is not None and not Path(cfg.target.view_file).is_absolute():
-        cfg.target.view_file = str((p.parent / cfg.target.view_file).resolve())
+        cfg.target.view_file = str((directory / cfg.target.view_file).resolve())
     return cfg
 
 

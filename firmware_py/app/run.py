@@ -27,7 +27,7 @@ import signal
 import sys
 from pathlib import Path
 
-from firmware_py.app.config import load_config
+from firmware_py.app.config import bundled_configs, load_config
 from firmware_py.app.live import LiveError, add_live_argument, start_live
 from firmware_py.app.wiring import build_loop
 from firmware_py.core.schema import ConfigError
@@ -203,7 +203,9 @@ def register(subparsers) -> None:
                               description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", metavar="FILE", default=None,
-                   help="YAML configuration (default: the embedded config/default.yaml)")
+                   help="YAML configuration file, or the name of a bundled one ("
+                        f"{', '.join(bundled_configs())}; default: the embedded "
+                        "config/default.yaml)")
     p.add_argument("--run-root", metavar="DIR", default=None,
                    help="override logging.root_dir (where run records go)")
     p.add_argument("--max-cycles", type=int, default=None, metavar="N",

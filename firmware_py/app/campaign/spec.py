@@ -16,8 +16,6 @@ import itertools
 import json
 import math
 from dataclasses import dataclass
-from importlib.resources import as_file
-from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import (
@@ -33,10 +31,10 @@ from firmware_py.app.campaign.poses import MAX_RUNS, Poses, unique
 from firmware_py.app.transports import hil_kinds
 from firmware_py.core.clock import TimeScale
 from firmware_py.core.control import ControllerConfig
-from firmware_py.core.schema import STRICT, ConfigError, read_yaml, validate
+from firmware_py.core.schema import STRICT, ConfigError, validate
 from firmware_py.core.tensor import EstimationConfig
 from firmware_py.core.views import REFERENCE_FRAMES
-from firmware_py.data import bundled_names, bundled_yaml, data_file
+from firmware_py.data import bundled_names, data_file, load_yaml
 from hil_sim.config import (
     PAPER_SCENE,
     ROOM_SCENE,
@@ -342,15 +340,6 @@ def validate_spec(data, source: str = "<campaign>") -> CampaignSpec:
 
 def load_spec(path) -> CampaignSpec:
     """A campaign YAML file -> CampaignSpec; a bare name that is not a file names a bundled
-    campaign. Raises SpecError (unreadable file, YAML syntax with line and column,
-    duplicate or unknown keys, bad values)."""
-    bundled = bundled_yaml(path, "campaigns")
-    if bundled is not None:
-        with as_file(bundled) as file:
-            return load_spec(file)
-    p = Path(path)
-    try:
-        data = read_yaml(p)
-    except ConfigError as exc:
-        raise SpecError(exc.source, exc.problems) from None
-    return validate_spec(data, str(p))
+    campaign (`firmware_py.data.load_yaml`). Raises SpecError (unreadable file, YAML
+    syntax with line and column, duplicate or unknown keys, bad values)."""
+    return load_yaml(path, validate_spec, folder="campaigns", error=SpecError)
