@@ -21,7 +21,6 @@ a scenario (``inject.*_at``, ``settle_time``) is simulated time, except
 from __future__ import annotations
 
 import math
-from importlib.resources import as_file
 from pathlib import Path
 from typing import Literal
 
@@ -29,8 +28,8 @@ from pydantic import BaseModel, Field, model_validator
 
 from firmware_py.core.angles import wrap
 from firmware_py.core.clock import TimeScale
-from firmware_py.core.schema import STRICT, ConfigError, SafePath, read_yaml, validate
-from firmware_py.data import bundled_names, bundled_yaml, data_file
+from firmware_py.core.schema import STRICT, ConfigError, SafePath, validate
+from firmware_py.data import bundled_names, data_file, load_yaml
 from hil_sim.config import (
     ROOM_SCENE,
     PlantConfig,
@@ -44,6 +43,11 @@ from hil_sim.odrive_axis import AxisConfig
 
 #: The bundled scenario files (package data, ``firmware_py.data``).
 SCENARIO_DIR = data_file("scenarios")
+#: The transport kinds whose far side the HIL simulator plays, and the process that
+#: plays it (``python -m MODULE``): a scenario's ``transport`` is one of them. Each is
+#: a kind of the transport registry (`firmware_py.app.transports`, whose `hil_kinds`
+#: are these; `tests/test_transports.py`).
+SIMULATORS: dict[str, str] = {"can": "hil_sim.can_node", "mavlink": "hil_sim.mavlink_vehicle"}
 #: Highest time scale of ``camera: rendered``: render + front end take 25-80 ms of wall
 #: time per frame on their own thread (docs/hil.md), i.e. frames up to 0.2 simulated s
 #: old at scale 2, against the loop's max_frame_age.
@@ -83,7 +87,8 @@ class Scenario(BaseModel):
     """One HIL run (see the module docstring).
 
     name:              label in the run record.
-    transport:         ``can`` (ODrive CANSimple node) or ``mavlink`` (ArduPilot Rover).
+    transport:         the transport whose far side the simulator plays (`SIMULATORS`):
+                       ``can`` (ODrive CANSimple node) or ``mavlink`` (ArduPilot Rover).
     initial:           start pose (x m, z m, phi deg); the target is the origin, heading 0.
     seed:              seeds the world, the sensor, the encoder noise and the estimator.
     world, sensor:     the landmark world and the bearing sensor (hil_sim.world/sensor).
@@ -119,7 +124,7 @@ class Scenario(BaseModel):
     model_config = STRICT
 
     name: str = "room"
-    transport: Literal["can", "mavlink"] = "can"
+    transport: Literal[tuple(SIMULATORS)] = "can"
     initial: StartPose = (-0.55, -1.35, -35.0)
     seed: int = Field(default=0, ge=0, le=2**32 - 1)
     world: WorldConfig = ROOM_SCENE
@@ -199,22 +204,17 @@ def bundled_scenarios() -> list[str]:
 
 def load_scenario(path) -> Scenario:
     """A scenario YAML file -> Scenario (``controller_config`` resolved against the file's
-    directory); a bare name that is not a file (``room``) names a bundled scenario. Raises
-    ScenarioError (unreadable file, YAML syntax with line and column, duplicate or unknown
-    keys, bad values)."""
-    bundled = bundled_yaml(path, "scenarios")
-    if bundled is not None:
-        with as_file(bundled) as file:
-            return load_scenario(file)
-    p = Path(path)
-    try:
-        data = read_yaml(p)
-    except ConfigError as exc:
-        raise ScenarioError(exc.source, exc.problems) from None
-    sc = validate_scenario(data, str(p))
+    directory); a bare name that is not a file (``room``) names a bundled scenario
+    (`firmware_py.data.load_yaml`). Raises ScenarioError (unreadable file, YAML syntax
+    with line and column, duplicate or unknown keys, bad values)."""
+    return load_yaml(path, validate_scenario, folder="scenarios", error=ScenarioError,
+                     resolve=_resolve_paths)
+
+
+def _resolve_paths(sc: Scenario, directory: Path) -> Scenario:
     if sc.controller_config is not None and not Path(sc.controller_config).is_absolute():
         sc = sc.model_copy(update={
-            "controller_config": str((p.parent / sc.controller_config).resolve())})
+            "controller_config": str((directory / sc.controller_config).resolve())})
     return sc
 
 

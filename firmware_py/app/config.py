@@ -10,15 +10,17 @@ controller     `firmware_py.core.config.ControllerConfig`
 estimation     `firmware_py.core.config.EstimationConfig`
 loop           `firmware_py.runtime.config.LoopConfig` (rate, staleness)
 supervisor     `firmware_py.runtime.config.SupervisorConfig`
-transport      one of `SimTransport` (kind: sim), `CanTransport` (kind: can),
-               `MavlinkTransport` (kind: mavlink), chosen by ``kind``
+transport      the section of one transport kind, chosen by ``kind``: the transport
+               registry's (`firmware_py.app.transports`: `SimTransport` below for
+               ``sim``, `drivers.config.CanTransport`, `drivers.config.MavlinkTransport`)
 target         `TargetConfig` (the taught target view)
 logging        `LoggingConfig` (run records, log level, lock file)
 camera, vision, capture, render, scene
                the vision engineer's sections (`tt1d teach`, rendered camera)
 =============  =================================================================
 
-`load_config(path)` returns a `Tt1dConfig` or raises `ConfigError`, whose ``problems``
+`load_config(path)` (a file, a bundled configuration's bare name, or None: the embedded
+default) returns a `Tt1dConfig` or raises `ConfigError`, whose ``problems``
 are one readable line per problem, each naming the key path (``robot.wheel_radius:
 must be > 0 (got -0.1)``): unknown keys (with the closest known key), wrong types,
 out-of-range values, duplicate keys, YAML syntax errors with line and column, and
@@ -28,20 +30,16 @@ cross-section inconsistencies. ``tt1d`` exits with code 2 on any of them.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal, Union
+from typing import Literal
 
 from pydantic import BaseModel, Field
 
-from drivers.config import (
-    BearingUdpConfig,
-    CanTransportConfig,
-    CaptureConfig,
-    MavlinkTransportConfig,
-)
+from drivers.config import CaptureConfig
+from firmware_py.app import transports
 from firmware_py.core.config import REFERENCE_FRAMES, ControllerConfig, EstimationConfig
 from firmware_py.core.robot import RobotConfig
-from firmware_py.core.schema import STRICT, ConfigError, SafePath, parse_yaml, read_yaml, validate
-from firmware_py.data import PRESET_NAMES, data_file, preset
+from firmware_py.core.schema import STRICT, ConfigError, SafePath, validate
+from firmware_py.data import PRESET_NAMES, bundled_names, data_file, load_yaml, preset
 from firmware_py.runtime.config import LoopConfig, SupervisorConfig
 from firmware_py.vision.config import CameraConfig, FrontendConfig
 from hil_sim.config import (
@@ -90,43 +88,10 @@ class SimTransport(BaseModel):
     target_frames: int = Field(default=REFERENCE_FRAMES, ge=1, le=1000)
 
 
-class CanTransport(BaseModel):
-    """ODrive CANSimple base over CAN (`kind: can`): ``can`` is the driver's section
-    (`drivers.odrive_can.CanTransportConfig`); bearing frames arrive over UDP
-    (``bearing_udp``: `drivers.bearing_udp.BearingUdpConfig`).
-
-    hil:  the peer is the HIL simulator (`tt1d hil`): allows ``loop.time_scale`` (the
-          simulator runs its plant at the same scale) and a target view taken from the
-          simulator at start-up. Never set it on a real robot.
-    seed: seeds the estimator's RANSAC (None: from the OS, the field default).
-    """
-
-    model_config = STRICT
-
-    kind: Literal["can"]
-    can: CanTransportConfig = CanTransportConfig()
-    bearing_udp: BearingUdpConfig = BearingUdpConfig()
-    hil: bool = False
-    seed: int | None = Field(default=None, ge=0)
-
-
-class MavlinkTransport(BaseModel):
-    """ArduPilot Rover over MAVLink (`kind: mavlink`): ``mavlink`` is the driver's section
-    (`drivers.mavlink_rover.MavlinkTransportConfig`); bearing frames arrive over UDP
-    (``bearing_udp``); ``hil`` and ``seed`` as in `CanTransport`."""
-
-    model_config = STRICT
-
-    kind: Literal["mavlink"]
-    mavlink: MavlinkTransportConfig = MavlinkTransportConfig()
-    bearing_udp: BearingUdpConfig = BearingUdpConfig()
-    hil: bool = False
-    seed: int | None = Field(default=None, ge=0)
-
-
-TransportConfig = Annotated[Union[SimTransport, CanTransport, MavlinkTransport],
-                            Field(discriminator="kind")]
-TRANSPORT_KINDS = ("sim", "can", "mavlink")
+# The `transport` section: one model per kind of the transport registry
+# (`firmware_py.app.transports`; SimTransport above is its "sim" entry, so it is defined
+# before the union is built from the registry here).
+TransportConfig = transports.config_union()
 
 
 class TargetConfig(BaseModel):
@@ -192,7 +157,7 @@ def cross_check(cfg: Tt1dConfig) -> list[str]:
     """Consistency between sections (each problem names the keys involved)."""
     problems = []
     sim = cfg.transport.kind == "sim"
-    hil = not sim and cfg.transport.hil
+    hil = not sim and getattr(cfg.transport, "hil", False)
     if cfg.loop.time_scale != 1.0 and not (sim or hil):
         problems.append(f"loop.time_scale: only the sim transport can run faster or slower "
                         f"than real time (got {cfg.loop.time_scale:g} with transport.kind "
@@ -250,18 +215,24 @@ def validate_config(data: dict, source: str = "<config>") -> Tt1dConfig:
     return cfg
 
 
+def bundled_configs() -> list[str]:
+    """Names of the bundled configurations (``default``, ``field-can``, ``hil-can``, ...)."""
+    return bundled_names("")
+
+
 def load_config(path=None) -> Tt1dConfig:
-    """Load and validate a YAML file (None: the embedded default, ``default.yaml`` of the
-    package data). Relative paths inside (target.view_file) are resolved against the
-    file's directory."""
-    if path is None:
-        text = data_file(DEFAULT_CONFIG).read_text(encoding="utf-8")
-        return validate_config(parse_yaml(text, f"<embedded {DEFAULT_CONFIG}>"),
-                               f"<embedded {DEFAULT_CONFIG}>")
-    p = Path(path)
-    cfg = validate_config(read_yaml(p), str(p))
+    """Load and validate a YAML file: a path, or the bare name of a bundled configuration
+    that is not a file here (``field-can``: `bundled_configs`); None: the embedded
+    default, ``default.yaml`` of the package data (`firmware_py.data.load_yaml`).
+    Relative paths inside (target.view_file) are resolved against the file's
+    directory."""
+    return load_yaml(data_file(DEFAULT_CONFIG) if path is None else path, validate_config,
+                     folder="", resolve=_resolve_paths)
+
+
+def _resolve_paths(cfg: Tt1dConfig, directory: Path) -> Tt1dConfig:
     if cfg.target.view_file is not None and not Path(cfg.target.view_file).is_absolute():
-        cfg.target.view_file = str((p.parent / cfg.target.view_file).resolve())
+        cfg.target.view_file = str((directory / cfg.target.view_file).resolve())
     return cfg
 
 

@@ -16,8 +16,6 @@ import itertools
 import json
 import math
 from dataclasses import dataclass
-from importlib.resources import as_file
-from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import (
@@ -31,10 +29,11 @@ from pydantic import (
 
 from firmware_py.app.campaign.poses import MAX_RUNS, Poses, unique
 from firmware_py.app.config import resolved, validate_config
+from firmware_py.app.transports import hil_kinds
 from firmware_py.core.clock import TimeScale
 from firmware_py.core.config import REFERENCE_FRAMES, ControllerConfig, EstimationConfig
-from firmware_py.core.schema import STRICT, ConfigError, read_yaml, validate
-from firmware_py.data import bundled_names, bundled_yaml, data_file, preset
+from firmware_py.core.schema import STRICT, ConfigError, validate
+from firmware_py.data import bundled_names, data_file, load_yaml, preset
 from hil_sim.config import (
     WorldConfig,
     check_start_pose,
@@ -120,7 +119,9 @@ class Success(BaseModel):
 class HilSettings(BaseModel):
     """``transport: hil``: each run is a `tt1d hil` run (two processes, real time).
 
-    link:        ``can`` (ODrive CANSimple node on socketcand) or ``mavlink`` (Rover).
+    link:        the transport of the runs, a kind the HIL simulator plays
+                 (`firmware_py.app.transports.hil_kinds`: ``can``, the ODrive CANSimple
+                 node on socketcand, or ``mavlink``, the Rover).
     time_scale:  simulated seconds per wall second (both processes).
     camera:      ``bearings`` (the simulator's bearing sensor) or ``rendered`` (images of
                  the scenario's scene at the true pose, `tt1d hil --camera rendered`;
@@ -129,7 +130,7 @@ class HilSettings(BaseModel):
 
     model_config = STRICT
 
-    link: Literal["can", "mavlink"] = "can"
+    link: Literal[hil_kinds()] = "can"
     time_scale: TimeScale = 3.0
     camera: Literal["bearings", "rendered"] = "bearings"
 
@@ -349,15 +350,6 @@ def validate_spec(data, source: str = "<campaign>") -> CampaignSpec:
 
 def load_spec(path) -> CampaignSpec:
     """A campaign YAML file -> CampaignSpec; a bare name that is not a file names a bundled
-    campaign. Raises SpecError (unreadable file, YAML syntax with line and column,
-    duplicate or unknown keys, bad values)."""
-    bundled = bundled_yaml(path, "campaigns")
-    if bundled is not None:
-        with as_file(bundled) as file:
-            return load_spec(file)
-    p = Path(path)
-    try:
-        data = read_yaml(p)
-    except ConfigError as exc:
-        raise SpecError(exc.source, exc.problems) from None
-    return validate_spec(data, str(p))
+    campaign (`firmware_py.data.load_yaml`). Raises SpecError (unreadable file, YAML
+    syntax with line and column, duplicate or unknown keys, bad values)."""
+    return load_yaml(path, validate_spec, folder="campaigns", error=SpecError)
