@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from firmware_py.core.angles import wrap_array
 from firmware_py.core.frames import BearingFrame
 from firmware_py.core.tensor import bearings_of_points
 from hil_sim.config import SensorConfig
@@ -68,8 +69,7 @@ class BearingSensor:
         if outliers and cfg.outlier_ratio > 0.0:
             wrong = self.rng.random(theta.size) < cfg.outlier_ratio
             theta = np.where(wrong, self.rng.uniform(-np.pi, np.pi, theta.size), theta)
-        self._seq += 1
-        return BearingFrame.create(ids, theta, stamp=float(stamp), seq=self._seq)
+        return self._frame(ids, theta, stamp)
 
     def measure_still(self, pose, frames: int, stamp: float = 0.0, *,
                       outliers: bool = True) -> list[BearingFrame]:
@@ -95,10 +95,18 @@ class BearingSensor:
             keep = visible.copy()
             if cfg.dropout_ratio > 0.0:
                 keep &= self.rng.random(keep.size) >= cfg.dropout_ratio
-            self._seq += 1
-            out.append(BearingFrame.create(self.world.ids[keep], self._noisy(theta[keep]),
-                                           stamp=float(stamp), seq=self._seq))
+            out.append(self._frame(self.world.ids[keep], self._noisy(theta[keep]), stamp))
         return out
+
+    def _frame(self, ids: np.ndarray, theta: np.ndarray, stamp: float) -> BearingFrame:
+        """The next frame of the world's own ids (unique int64, a fresh array) and finite
+        bearings (rad): the values `BearingFrame.create` would give, without its checks of
+        outside data (they cost a fifth of a measurement)."""
+        self._seq += 1
+        bearings = wrap_array(theta)
+        ids.setflags(write=False)
+        bearings.setflags(write=False)
+        return BearingFrame(ids=ids, bearings=bearings, stamp=float(stamp), seq=self._seq)
 
     def _noisy(self, theta: np.ndarray) -> np.ndarray:
         """theta (rad) plus this frame's Gaussian noise."""
