@@ -39,6 +39,8 @@ RADIAL_TAIL = (-3.015, -10.059, 161.29)
 #: the bootstrap of the campaigns that showed the stall: 0.1 m/s, straight on, 40 s
 OLD_BOOTSTRAP = {"bootstrap_speed": 0.1, "bootstrap_dogleg_after": None,
                  "bootstrap_max_duration": 40.0}
+#: a bootstrap that cannot gain the baseline 20 m out in its 40 s
+SLOW_BOOTSTRAP = {**OLD_BOOTSTRAP, "bootstrap_speed": 0.02}
 #: paper-catchment runs 749 and 875 with one seed for all: 24 m out, heading away from
 #: the target; the 40 s straight bootstrap faulted
 #: room-annulus-noise05 run 24 (its own seed): the baseline test passed after 25 s
@@ -75,19 +77,32 @@ def campaign_run(name, pose, seed=0, reference_frames=None, **controller):
 
 @pytest.mark.parametrize("pose", [STALL, POSITION_TIMEOUT, ORIENTATION_TIMEOUT])
 def test_a_bootstrap_that_never_trusts_its_estimate_faults_within_its_bounds(pose):
-    """With the campaign's old bootstrap (0.1 m/s for at most 40 s) and its one frame per
-    reference view the baseline test never passes: the run ends in the bootstrap fault at
-    40 s with its reason, and never further from the target than it started plus the
-    bootstrap's distance bound. (With 10 frames per reference view two of the three
-    starts pass the baseline test even at 0.1 m/s.)"""
-    row = campaign_run("paper-catchment", pose, reference_frames=ONE_FRAME, **OLD_BOOTSTRAP)
-    max_s, max_m = ControllerConfig(**OLD_BOOTSTRAP).phase_bounds()["bootstrap"]
+    """A bootstrap far too slow for the baseline test (0.02 m/s for at most 40 s, no
+    dogleg, one frame per reference view: 0.8 m of baseline 20 m out, where 5-8 m are
+    needed) at the three starts that stalled the campaign's old bootstrap: the run ends
+    in the bootstrap fault at 40 s of bootstrap with its reason, and never further from
+    the target than it started plus the bootstrap's distance bound. (Through the firmware
+    loop the old 0.1 m/s bootstrap still stalls at the first of them; the other two
+    gained trust after 31 s and later.)"""
+    settings, p = campaign_settings("paper-catchment", pose, reference_frames=ONE_FRAME,
+                                    **SLOW_BOOTSTRAP)
+    row = run_offline(settings, p, time.monotonic)
+    max_s, max_m = ControllerConfig(**SLOW_BOOTSTRAP).phase_bounds()["bootstrap"]
     assert not row["success"] and not row["done"] and row["final_phase"] == "bootstrap"
     assert row["failure"].startswith("bootstrap: no trustworthy estimate after 40.0 s / "
-                                     "4.00 m travelled (bounds 40 s, 5 m)"), row["failure"]
-    assert row["duration_s"] <= max_s + 0.05
+                                     "0.80 m travelled (bounds 40 s, 1 m)"), row["failure"]
+    r = simulate(run_config(settings, p), SimulationConfig(duration_s=250.0))
+    assert r.phase_durations["bootstrap"] <= max_s + 1.0 / 20.0 + 1e-9
     start = math.hypot(pose[0], pose[1])
     assert math.hypot(row["final_x"], row["final_z"]) <= start + max_m
+
+
+def test_the_old_bootstrap_still_stalls_at_the_first_start():
+    """The campaign's old bootstrap (0.1 m/s for 40 s, one frame per reference view) at
+    the first stalled start: through the firmware loop it faults in the bootstrap too."""
+    row = campaign_run("paper-catchment", STALL, reference_frames=ONE_FRAME, **OLD_BOOTSTRAP)
+    assert not row["done"] and row["failure"].startswith(
+        "bootstrap: no trustworthy estimate after 40.0 s / 4.00 m travelled"), row["failure"]
 
 
 @pytest.mark.parametrize("pose", FAR_RADIAL)
