@@ -19,9 +19,9 @@ Wire format, version 1 (one frame per datagram, little-endian)::
 Total size 24 + 16 n bytes, plus 32 with a tag, exactly. The receiver stamps a frame on
 ITS clock: ``stamp = arrival time - age`` (no clock synchronisation between processes
 needed). Anything else (wrong size, magic, version, flags, non-finite stamp/age,
-duplicate ids; with a key: a missing or wrong tag) is a bad packet: counted by reason
-in `BearingUdpSource.counters` (``bad``, ``bad_<reason>``), never raised. A receiver
-without a key ignores a tag.
+duplicate ids; with a key: a missing or wrong tag) is a bad packet: counted by its
+`BadFrameReason` (`BearingUdpSource.bad_frame_counts`, and in `BearingUdpSource.counters`
+as ``bad``, ``bad_<reason>``), never raised. A receiver without a key ignores a tag.
 
 Guard rules of `BearingUdpSource` (`drivers.datagram_guard.SenderGuard`): one sender is
 pinned per source (the first, or ``BearingUdpConfig.sender``); frames of any other
@@ -63,6 +63,7 @@ from drivers.datagram_guard import (
 from drivers.udp_drops import DropCountingReceiver
 from firmware_py.core.frames import BadFrameError, BearingFrame
 from firmware_py.core.ports import BearingSource
+from firmware_py.core.reasons import BadFrameReason
 
 log = logging.getLogger("tt1d.bearing_udp")
 
@@ -101,42 +102,45 @@ def decode_frame(data: bytes, arrival: float, *,
     """(frame stamped ``arrival - age`` on the receiver's clock, sender stamp). With
     ``key``, the frame must carry a valid tag.
 
-    Raises `BadFrameError` with a reason prefix (``size``, ``magic``, ``version``,
-    ``flags``, ``auth``, ``stamp``, ``content``).
+    Raises `BadFrameError` with its `BadFrameReason` (SIZE, MAGIC, VERSION, FLAGS, AUTH,
+    STAMP, CONTENT), message ``"<reason>: <detail>"``.
     """
+    bad = BadFrameError.because
     if len(data) < HEADER.size:
-        raise BadFrameError(f"size: {len(data)} bytes is shorter than the header")
+        raise bad(BadFrameReason.SIZE, f"{len(data)} bytes is shorter than the header")
     magic, version, flags, n, seq, stamp, age = HEADER.unpack_from(data)
     if magic != MAGIC:
-        raise BadFrameError(f"magic: {magic!r}")
+        raise bad(BadFrameReason.MAGIC, f"{magic!r}")
     if version != VERSION:
-        raise BadFrameError(f"version: {version} (this receiver reads {VERSION})")
+        raise bad(BadFrameReason.VERSION, f"{version} (this receiver reads {VERSION})")
     if flags & ~FLAG_TAG:
-        raise BadFrameError(f"flags: 0x{flags:02x}")
+        raise bad(BadFrameReason.FLAGS, f"0x{flags:02x}")
     body = HEADER.size + 16 * n
     if len(data) != body + (TAG_SIZE if flags & FLAG_TAG else 0):
-        raise BadFrameError(f"size: {len(data)} bytes for {n} features"
-                            f"{' and a tag' if flags & FLAG_TAG else ''}")
+        raise bad(BadFrameReason.SIZE, f"{len(data)} bytes for {n} features"
+                                       f"{' and a tag' if flags & FLAG_TAG else ''}")
     if key is not None:
         if not flags & FLAG_TAG:
-            raise BadFrameError("auth: no authentication tag")
+            raise bad(BadFrameReason.AUTH, "no authentication tag")
         if not hmac.compare_digest(_tag(key, data[:body]), data[body:]):
-            raise BadFrameError("auth: wrong authentication tag")
+            raise bad(BadFrameReason.AUTH, "wrong authentication tag")
     if not (math.isfinite(stamp) and math.isfinite(age) and age >= 0.0):
-        raise BadFrameError(f"stamp: stamp {stamp}, age {age}")
+        raise bad(BadFrameReason.STAMP, f"stamp {stamp}, age {age}")
     ids = np.frombuffer(data, dtype="<i8", count=n, offset=HEADER.size)
     bearings = np.frombuffer(data, dtype="<f8", count=n, offset=HEADER.size + 8 * n)
     try:
         frame = BearingFrame.create(ids, bearings, stamp=arrival - age, seq=seq)
     except BadFrameError as exc:
-        raise BadFrameError(f"content: {exc}") from None
+        raise bad(BadFrameReason.CONTENT, str(exc)) from None
     return frame, stamp
 
 
-#: How `BearingUdpSource.reason` words each kind of rejected datagram.
+#: How `BearingUdpSource.reason` words each kind of rejected datagram (the keys of its
+#: `RejectTally`: the guard's verdicts, and ``bad_auth`` / ``bad`` for bad packets).
+UNAUTHENTICATED, MALFORMED = "bad_auth", "bad"
 _REJECTED = {FOREIGN: "from a foreign sender", REGRESSION: "with a regressing seq from",
              DUPLICATE: "with a duplicate seq from",
-             "bad_auth": "unauthenticated from", "bad": "malformed from"}
+             UNAUTHENTICATED: "unauthenticated from", MALFORMED: "malformed from"}
 
 
 def describe_rejections(by_reason: dict[str, Counter], window: float) -> str:
@@ -172,6 +176,7 @@ class BearingUdpSource(BearingSource):
         self.config = config or BearingUdpConfig()
         self.clock = clock
         self.counters: Counter = Counter()
+        self.bad: Counter[BadFrameReason] = Counter()   # bad packets by reason
         self.last_arrival: float | None = None
         self.guard = SenderGuard(sender=self.config.sender_address,
                                  sender_timeout=self.config.sender_timeout,
@@ -218,10 +223,7 @@ class BearingUdpSource(BearingSource):
             try:
                 frame, _ = decode_frame(data, arrival, key=self._key)
             except BadFrameError as exc:
-                kind = str(exc).split(":", 1)[0]
-                self.counters["bad"] += 1
-                self.counters["bad_" + kind] += 1
-                self.rejected.add(arrival, "bad_auth" if kind == "auth" else "bad", address)
+                self._count_bad(exc.reason, arrival, address)
                 continue
             verdict = self.guard.admit(address, frame.seq, arrival)
             if verdict is not None:
@@ -233,6 +235,16 @@ class BearingUdpSource(BearingSource):
             self.counters["frames"] += 1
             self.last_arrival = arrival
         return self._judge(newest)
+
+    def _count_bad(self, reason: BadFrameReason, arrival: float, address: Address) -> None:
+        self.bad[reason] += 1
+        self.counters["bad"] += 1
+        self.counters[f"bad_{reason.value}"] += 1
+        auth = reason is BadFrameReason.AUTH
+        self.rejected.add(arrival, UNAUTHENTICATED if auth else MALFORMED, address)
+
+    def bad_frame_counts(self) -> dict[BadFrameReason, int]:
+        return dict(self.bad)
 
     def _judge(self, newest: BearingFrame | None) -> BearingFrame | None:
         """Withhold frames while the rejections of the window reach ``max_rejected``."""

@@ -17,8 +17,9 @@ Decoding reads frames the way the firmware does (0.5.6 source, can_simple.cpp): 
 remote or zero-length frame of a message the axis sends is a request for it; other
 frames must hold every byte their signals use (extra bytes are ignored; Clear_Errors may
 be empty). Outside data never raises anything but `CanSimpleError` (a
-`firmware_py.core.frames.BadFrameError`) whose ``reason`` (one of `GARBAGE_REASONS`)
-lets callers count garbage by kind.
+`firmware_py.core.frames.BadFrameError`) whose ``reason`` (a
+`firmware_py.core.reasons.BadFrameReason`, one of `GARBAGE_REASONS`) lets callers count
+garbage by kind.
 
 Units: velocities in motor rev/s, positions in motor rev, torque in Nm.
 """
@@ -36,6 +37,7 @@ import cantools
 
 from drivers.config import MAX_NODE_ID
 from firmware_py.core.frames import BadFrameError
+from firmware_py.core.reasons import BadFrameReason
 from firmware_py.data import data_file
 
 #: The DBC of each firmware version (frame ids = cmd ids).
@@ -165,16 +167,17 @@ class AxisError(enum.IntFlag):
 
 
 #: Reasons `CanSimpleError` can carry.
-GARBAGE_REASONS = ("extended_id", "remote_or_error", "unknown_cmd", "dlc", "non_finite",
-                   "decode")
+GARBAGE_REASONS = (BadFrameReason.EXTENDED_ID, BadFrameReason.REMOTE_OR_ERROR,
+                   BadFrameReason.UNKNOWN_CMD, BadFrameReason.DLC, BadFrameReason.NON_FINITE,
+                   BadFrameReason.DECODE)
 
 
 class CanSimpleError(BadFrameError):
-    """A CAN frame that is not a valid CANSimple message of the tt1d subset."""
+    """A CAN frame that is not a valid CANSimple message of the tt1d subset: ``reason``
+    (one of `GARBAGE_REASONS`), message ``"<reason>: <detail>"``."""
 
-    def __init__(self, reason: str, detail: str):
-        super().__init__(f"{reason}: {detail}")
-        self.reason = reason
+    def __init__(self, reason: BadFrameReason, detail: str):
+        super().__init__(f"{reason.value}: {detail}", reason)
 
 
 @dataclass(frozen=True)
@@ -298,31 +301,36 @@ class CanSimple:
     def decode(self, msg: can.Message) -> CanSimpleMessage:
         """Decode a received frame; raises `CanSimpleError` (with ``reason``) on garbage."""
         if msg.is_extended_id:
-            raise CanSimpleError("extended_id", f"0x{msg.arbitration_id:x} is a 29-bit id")
+            raise CanSimpleError(BadFrameReason.EXTENDED_ID,
+                                 f"0x{msg.arbitration_id:x} is a 29-bit id")
         if msg.is_error_frame:
-            raise CanSimpleError("remote_or_error", f"error frame 0x{msg.arbitration_id:x}")
+            raise CanSimpleError(BadFrameReason.REMOTE_OR_ERROR,
+                                 f"error frame 0x{msg.arbitration_id:x}")
         node_id, cmd_id = split_id(msg.arbitration_id)
         msg_def = self._messages.get(cmd_id)
         if msg_def is None:
-            raise CanSimpleError("unknown_cmd", f"cmd 0x{cmd_id:02x} "
-                                 f"(id 0x{msg.arbitration_id:03x}, firmware {self.firmware})")
+            raise CanSimpleError(BadFrameReason.UNKNOWN_CMD,
+                                 f"cmd 0x{cmd_id:02x} (id 0x{msg.arbitration_id:03x}, "
+                                 f"firmware {self.firmware})")
         cmd = Cmd(cmd_id)
         data = bytes(msg.data) if not msg.is_remote_frame else b""
         if cmd in AXIS_TO_HOST and (msg.is_remote_frame or not data):
             return CanSimpleMessage(node_id=node_id, cmd=cmd, request=True)
         if msg.is_remote_frame:
-            raise CanSimpleError("remote_or_error", f"remote {MESSAGE_NAMES[cmd]}")
+            raise CanSimpleError(BadFrameReason.REMOTE_OR_ERROR, f"remote {MESSAGE_NAMES[cmd]}")
         if len(data) < self._min_length[cmd]:
-            raise CanSimpleError("dlc", f"{MESSAGE_NAMES[cmd]} needs "
+            raise CanSimpleError(BadFrameReason.DLC, f"{MESSAGE_NAMES[cmd]} needs "
                                  f"{self._min_length[cmd]} bytes, got {len(data)}")
         data = data[:msg_def.length].ljust(msg_def.length, b"\0")
         try:
             values = msg_def.decode(data, decode_choices=False) if msg_def.signals else {}
         except Exception as exc:  # noqa: BLE001 - cantools raises several types on bad data
-            raise CanSimpleError("decode", f"{MESSAGE_NAMES[cmd]}: {exc}") from None
+            raise CanSimpleError(BadFrameReason.DECODE,
+                                 f"{MESSAGE_NAMES[cmd]}: {exc}") from None
         for name, value in values.items():
             if isinstance(value, float) and not math.isfinite(value):
-                raise CanSimpleError("non_finite", f"{MESSAGE_NAMES[cmd]}.{name} = {value}")
+                raise CanSimpleError(BadFrameReason.NON_FINITE,
+                                     f"{MESSAGE_NAMES[cmd]}.{name} = {value}")
         return CanSimpleMessage(node_id=node_id, cmd=cmd, signals=dict(values))
 
     def describe_error(self, code: int) -> str:

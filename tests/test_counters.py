@@ -20,8 +20,9 @@ from drivers.fakes import FakeBase
 from drivers.odrive_can import OdriveCanDriver
 from firmware_py.core.control import ControlOutput
 from firmware_py.core.ports import BaseDriver, BearingSource
+from firmware_py.core.reasons import InvalidReason
 from firmware_py.core.robot import RobotConfig
-from firmware_py.runtime.loop import bad_frames_by_reason, hold_kind
+from firmware_py.runtime.loop import hold_kind
 from firmware_py.runtime.mcap_read import read_mcap
 from firmware_py.runtime.phases import Phase
 from firmware_py.runtime.records import RunRecord
@@ -88,7 +89,7 @@ def test_bad_bearing_datagrams_are_counted_into_summary_and_telemetry_and_name_t
     assert cause.startswith("stale frames")
     note = re.search(r"; (\d+) bad bearing frames in the last ([\d.]+) s \((.+)\)$", cause)
     assert note, cause
-    reasons = bad_frames_by_reason(udp.source.counter_snapshot())
+    reasons = {r.value: n for r, n in udp.source.bad_frame_counts().items()}
     assert 0 < int(note[1]) <= udp.junk and float(note[2]) >= 1.0
     assert {r.split(" ")[0] for r in note[3].split(", ")} <= set(reasons), cause
     end = time.monotonic() + WAIT_S                      # every datagram read (bounded)
@@ -98,10 +99,12 @@ def test_bad_bearing_datagrams_are_counted_into_summary_and_telemetry_and_name_t
     run_dir = udp.rig.loop.record.path
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["bad_frames"] == result.bad_frames == udp.junk
-    assert summary["bad_frames_by_reason"] == bad_frames_by_reason(udp.source.counter_snapshot())
+    by_reason = {r.value: n for r, n in udp.source.bad_frame_counts().items()}
+    assert summary["bad_frames_by_reason"] == by_reason
     assert sum(summary["bad_frames_by_reason"].values()) == udp.junk
     counters = summary["counters"]
     assert counters == result.counters
+    assert all(counters[f"bearing.bad_{r}"] == n for r, n in by_reason.items())
     assert counters["bearing.bad"] == udp.junk and counters["bearing.frames"] >= udp.seq - 2
     assert counters["loop.holds"] == counters["loop.holds_stale_frames"] == 1
     assert counters["loop.cycles"] == udp.rig.loop.cycles
@@ -122,7 +125,8 @@ def test_an_invalid_controller_output_hold_names_the_controller_s_reason():
             out = super().step(t, est)
             if not out.valid:
                 out = ControlOutput(v=0.0, w=0.0, phase=out.phase, done=False, valid=False,
-                                    diagnostics={"invalid_geometry": 1.0})
+                                    diagnostics={"invalid_geometry": 1.0},
+                                    invalid_reason=InvalidReason.GEOMETRY)
             return out
 
     rig = Rig(Invalid(FULL))

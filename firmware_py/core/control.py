@@ -35,6 +35,7 @@ from pydantic import BaseModel, Field
 
 from firmware_py.core import tensor_pose
 from firmware_py.core.final_approach import FinalApproach
+from firmware_py.core.reasons import InvalidReason
 from firmware_py.core.schema import STRICT
 from firmware_py.core.tensor import TensorError, TensorEstimate, normalize, tensor_rate
 
@@ -193,6 +194,7 @@ class ControlResult(Protocol):
                          "orientation" or "done".
     done:                the run is over (the loop stops the base).
     valid:               False: command zero, the estimate did not allow a command.
+    invalid_reason:      why not valid (an `InvalidReason`; None when valid or unknown).
     diagnostics:         numbers for the run record (y1, y2, yd1, yd2, s1, s2, det, ...).
     fault:               "" or why the run cannot go on (with valid=False, latched until
                          `reset`): a phase outlasted its duration or its commanded path
@@ -208,6 +210,7 @@ class ControlResult(Protocol):
     valid: bool
     diagnostics: dict[str, float]
     fault: str
+    invalid_reason: InvalidReason | None
 
 
 class Controller(Protocol):
@@ -223,7 +226,8 @@ class Controller(Protocol):
 @dataclass
 class ControlOutput:
     """One cycle's command (a `ControlResult`). valid=False means "command zero"
-    (v = w = 0); law: the law that produced it (a `LAW_CODES` key)."""
+    (v = w = 0), ``invalid_reason`` says why; law: the law that produced it (a
+    `LAW_CODES` key)."""
 
     v: float
     w: float
@@ -233,6 +237,7 @@ class ControlOutput:
     diagnostics: dict[str, float] = field(default_factory=dict)
     law: str = "none"
     fault: str = ""
+    invalid_reason: InvalidReason | None = None
 
 
 def decoupling_matrix(T, phi1: float, normaliser: float, m21_sign: str = "derived"
@@ -324,15 +329,17 @@ class HomingController:
         return self._t_switch
 
     # ------------------------------------------------------------------ helpers
-    def _invalid(self, reason: str, **diag: float) -> ControlOutput:
-        d = {"invalid_" + reason: 1.0, "law": 0.0}
+    def _invalid(self, reason: InvalidReason, **diag: float) -> ControlOutput:
+        """Zero, valid=False, for ``reason`` (also the diagnostic ``invalid_<reason>``)."""
+        d = {f"invalid_{reason.value}": 1.0, "law": 0.0}
         d.update(diag)
-        return ControlOutput(0.0, 0.0, self.phase, self._done, False, d, "none")
+        return ControlOutput(0.0, 0.0, self.phase, self._done, False, d, "none",
+                             invalid_reason=reason)
 
     def _out(self, v: float, w: float, law: str, diag: dict[str, float]) -> ControlOutput:
         c = self.config
         if not (math.isfinite(v) and math.isfinite(w)):
-            return self._invalid("nonfinite_command", **diag)
+            return self._invalid(InvalidReason.NONFINITE_COMMAND, **diag)
         v = _clip(v, c.max_linear_velocity)
         w = _clip(w, c.max_angular_velocity)
         diag["law"] = LAW_CODES[law]
@@ -465,9 +472,9 @@ class HomingController:
         try:
             t = float(t)
         except (TypeError, ValueError):
-            return self._invalid("time")
+            return self._invalid(InvalidReason.TIME)
         if not math.isfinite(t) or (self._last_t is not None and t < self._last_t):
-            return self._invalid("time")
+            return self._invalid(InvalidReason.TIME)
         out = self._step_at(t, estimate)
         self._cmd = (out.v, out.w, t)
         return out
@@ -484,14 +491,14 @@ class HomingController:
         if self._t0 is not None and self._beyond_bounds(t, at_limit=False):
             return self._faulted()
         if estimate is None or not isinstance(estimate, TensorEstimate):
-            return self._invalid("no_estimate")
+            return self._invalid(InvalidReason.NO_ESTIMATE)
         try:
             raw = np.asarray(estimate.tensor, dtype=float).reshape(-1).tolist()
             ok = len(raw) == 8 and all(math.isfinite(e) for e in raw) and any(raw)
         except (TypeError, ValueError):
             ok = False
         if not ok:
-            return self._invalid("nonfinite_tensor")
+            return self._invalid(InvalidReason.NONFINITE_TENSOR)
         self._last_t = t
         if self._t0 is None:
             self._t0 = t
@@ -499,14 +506,14 @@ class HomingController:
         try:
             return self._dispatch(t, estimate)
         except (TensorError, ValueError, ZeroDivisionError, FloatingPointError) as exc:
-            return self._invalid("geometry", error=float(len(str(exc)) > 0))
+            return self._invalid(InvalidReason.GEOMETRY, error=float(len(str(exc)) > 0))
 
     def _dispatch(self, t: float, estimate: TensorEstimate) -> ControlOutput:
         """The current phase's law on a well-formed estimate."""
         if self.phase == "bootstrap":
             return self._bootstrap(t, estimate)
         if not estimate.trustworthy:
-            return self._invalid("untrustworthy")
+            return self._invalid(InvalidReason.UNTRUSTWORTHY)
         if self._t1 is not None:
             self._from_estimator(estimate)    # the estimator may refine phi1 and t1
         unit = self._oriented_unit(estimate)
@@ -553,7 +560,7 @@ class HomingController:
 
     def _faulted(self) -> ControlOutput:
         """The latched fault: zero, valid=False, `fault` = the reason."""
-        out = self._invalid("fault", **self._fault_diag)
+        out = self._invalid(InvalidReason.FAULT, **self._fault_diag)
         out.fault = self._fault
         return out
 

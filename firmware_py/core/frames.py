@@ -13,10 +13,23 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_py.core.angles import wrap_array
+from firmware_py.core.reasons import BadFrameReason
+
+_CONTENT = BadFrameReason.CONTENT
 
 
 class BadFrameError(ValueError):
-    """Outside data (a bearing frame, a bus message) is malformed."""
+    """Outside data (a bearing frame, a bus message) is malformed: ``reason`` says why
+    (typed, for counting), the message says it to a person."""
+
+    def __init__(self, message: str, reason: BadFrameReason):
+        super().__init__(message)
+        self.reason = reason
+
+    @classmethod
+    def because(cls, reason: BadFrameReason, detail: str) -> BadFrameError:
+        """The error ``"<reason>: <detail>"``."""
+        return cls(f"{reason.value}: {detail}", reason)
 
 
 @dataclass(frozen=True)
@@ -39,7 +52,8 @@ class BearingFrame:
 
     @staticmethod
     def create(ids, bearings, stamp: float, seq: int = 0) -> "BearingFrame":
-        """Validate outside data and build a frame; raises `BadFrameError`.
+        """Validate outside data and build a frame; raises `BadFrameError` (reason
+        `BadFrameReason.CONTENT`).
 
         Features with a non-finite bearing are dropped (a dropout), duplicate ids
         and mismatched lengths are errors, bearings are wrapped into (-pi, pi].
@@ -48,15 +62,15 @@ class BearingFrame:
             ids_arr = np.asarray(ids, dtype=np.int64).reshape(-1)
             brg = np.asarray(bearings, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError, OverflowError) as exc:
-            raise BadFrameError(f"bearing frame is not numeric: {exc}") from None
+            raise BadFrameError(f"bearing frame is not numeric: {exc}", _CONTENT) from None
         if ids_arr.shape != brg.shape:
             raise BadFrameError(
-                f"bearing frame has {ids_arr.size} ids but {brg.size} bearings"
-            )
+                f"bearing frame has {ids_arr.size} ids but {brg.size} bearings", _CONTENT)
         if not isinstance(stamp, (int, float)) or not math.isfinite(stamp):
-            raise BadFrameError(f"bearing frame stamp is not a finite time: {stamp!r}")
+            raise BadFrameError(f"bearing frame stamp is not a finite time: {stamp!r}",
+                                _CONTENT)
         if np.unique(ids_arr).size != ids_arr.size:
-            raise BadFrameError("bearing frame has duplicate feature ids")
+            raise BadFrameError("bearing frame has duplicate feature ids", _CONTENT)
         keep = np.isfinite(brg)
         ids_arr, brg = ids_arr[keep], brg[keep]
         brg = wrap_array(brg)

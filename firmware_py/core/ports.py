@@ -15,10 +15,10 @@ transport in `drivers/`.
 
 Optional capabilities are declared here with a default, so the loop never has to ask
 whether a driver has them: `BearingSource.status` / `BearingSource.reason` (None: the
-source does not report its state), `BaseDriver.notify` (does nothing) and
+source does not report its state), `BearingSource.bad_frame_counts` (the frames it
+rejected, by `BadFrameReason`; {}), `BaseDriver.notify` (does nothing) and
 `counter_snapshot` on both (a copy of the driver's ``counters`` mapping, ints only; {}
-without one). A bearing source counts each frame it rejects as ``bad`` and
-``bad_<reason>`` (the loop reports these as bad frames).
+without one). The loop reports a source's rejected frames as bad frames.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from firmware_py.core.frames import BearingFrame
+from firmware_py.core.reasons import BadFrameReason
 
 #: Severities of `BaseDriver.notify`, on the syslog / MAV_SEVERITY scale (0 emergency .. 7 debug).
 NOTIFY_SEVERITY_ERROR = 3
@@ -64,6 +65,12 @@ class BearingSource(abc.ABC):
         """Human-readable account of `status` ("" or None when there is nothing to say).
         Default None."""
         return None
+
+    def bad_frame_counts(self) -> dict[BadFrameReason, int]:
+        """The frames rejected so far, by reason (a copy; only reasons that occurred).
+        Default {}: the source rejects nothing or does not say. The loop calls it about
+        once per second and when it holds, never per cycle."""
+        return {}
 
     def counter_snapshot(self) -> dict[str, int]:
         """The counters so far (name -> count: bad frames by reason, garbage, drops...): a

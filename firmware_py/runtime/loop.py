@@ -37,7 +37,8 @@ Counters (`FirmwareLoop.counter_totals`): the bearing source's and the base driv
 ``record.*``, ``loop.*``; sampled every `COUNTER_PERIOD_S` (never per cycle) into the
 record (/tt1d/counters) and, final, into summary.json and `LoopResult.counters`. A hold
 names what the inputs did: the bearing source's account, the bad frames of the last
-`BAD_FRAME_WINDOW_S` or more by reason, the controller's reason for an invalid output.
+`BAD_FRAME_WINDOW_S` or more by reason (`BearingSource.bad_frame_counts`, the loop's own
+by `BadFrameError.reason`), the controller's `invalid_reason` for an invalid output.
 A lost run record (`RunRecord.lost`, with ``stop_on_loss``) is a fault.
 """
 
@@ -59,6 +60,7 @@ from firmware_py.core.control import Controller, ControlResult
 from firmware_py.core.estimator import Estimator
 from firmware_py.core.frames import BadFrameError, BearingFrame
 from firmware_py.core.ports import NOTIFY_SEVERITY_ERROR, BaseDriver, BaseFeedback, BearingSource
+from firmware_py.core.reasons import BadFrameReason
 from firmware_py.core.schema import STRICT
 from firmware_py.core.tensor import TensorEstimate
 from firmware_py.core.views import REFERENCE_FRAMES, average_frames, form_triplets
@@ -91,16 +93,6 @@ def hold_kind(cause: str) -> str:
     if len(head) > 1 and head[0].isdigit() and head[1] == "inliers":
         return "few_inliers"
     return "other"
-
-
-def bad_frames_by_reason(counts: dict[str, int]) -> dict[str, int]:
-    """A bearing source's rejected frames by reason from its counters (``bad_<reason>``;
-    what ``bad`` counts beyond them is ``other``)."""
-    out = {k[4:]: n for k, n in counts.items() if k.startswith("bad_") and n}
-    rest = counts.get("bad", 0) - sum(out.values())
-    if rest > 0:
-        out["other"] = rest
-    return out
 
 
 class LoopConfig(BaseModel):
@@ -256,7 +248,7 @@ class FirmwareLoop:
         self._samples: deque = deque(maxlen=8)   # (t, bad frames by reason)
         self._next_sample = -math.inf
         self._counter_failures: set[str] = set()
-        self._invalid_reason: str | None = None
+        self._invalid_reason: str | None = None   # the last invalid output's, its value
         self.initial: BearingFrame | None = None
         self._initial_frames: list[BearingFrame] = []   # collected for the initial view
         self.initial_restarts = 0                # collections of the initial view restarted
@@ -334,7 +326,7 @@ class FirmwareLoop:
         """"N bad bearing frames in the last T s (reason n, ...)" since the newest
         counter sample at least `BAD_FRAME_WINDOW_S` old, else the oldest ("" when
         there were none)."""
-        current = self._bad_counts(self._snapshot("bearing", self.source))
+        current = self._bad_counts(self._source_bad_frames())
         since, before = (self.t_start if self.t_start is not None else now), {}
         for i, (t, counts) in enumerate(self._samples):
             if i == 0 or t <= now - BAD_FRAME_WINDOW_S:
@@ -346,10 +338,21 @@ class FirmwareLoop:
         return (f"{sum(delta.values())} bad bearing frames in the last {now - since:.1f} s "
                 f"({reasons})")
 
+    def _source_bad_frames(self) -> dict[str, int]:
+        """The source's rejected frames by reason (`BearingSource.bad_frame_counts`); {}
+        (logged once) if it fails."""
+        try:
+            return {r.value: n for r, n in self.source.bad_frame_counts().items()}
+        except Exception as exc:  # noqa: BLE001 - counters must not stop the robot
+            if "bearing" not in self._counter_failures:
+                self._counter_failures.add("bearing")
+                log.warning("cannot read the bearing counters: %s: %s",
+                            type(exc).__name__, exc)
+            return {}
+
     def _bad_counts(self, source_counts: dict[str, int]) -> dict[str, int]:
-        """Bad frames by reason so far: the source's (`bad_frames_by_reason`) and the
-        loop's."""
-        out = bad_frames_by_reason(source_counts)
+        """Bad frames by reason so far: the source's and the loop's."""
+        out = dict(source_counts)
         for reason, n in self._loop_bad.items():
             out[reason] = out.get(reason, 0) + n
         return out
@@ -393,17 +396,17 @@ class FirmwareLoop:
             frame = self.source.poll()
             if frame is not None:
                 if not isinstance(frame, BearingFrame):
-                    raise BadFrameError(f"type: bearing source returned "
-                                        f"{type(frame).__name__}")
+                    raise BadFrameError.because(BadFrameReason.TYPE, f"bearing source "
+                                                f"returned {type(frame).__name__}")
                 if frame.stamp > now + self.config.max_frame_age:
-                    raise BadFrameError(f"future: frame stamp {frame.stamp:.3f} s is in the "
-                                        f"future (now {now:.3f} s)")
+                    raise BadFrameError.because(BadFrameReason.FUTURE, f"frame stamp "
+                                                f"{frame.stamp:.3f} s is in the future "
+                                                f"(now {now:.3f} s)")
                 if self.frame is None or frame.stamp >= self.frame.stamp:
                     self.frame = frame
                     self._new_frame = True
         except BadFrameError as exc:
-            reason = str(exc).split(":", 1)[0]
-            self._loop_bad[reason if reason.isidentifier() else "other"] += 1
+            self._loop_bad[exc.reason.value] += 1
             self._loop_bad_total += 1
             self._event(now, "bad_frame", str(exc))
         except Exception as exc:  # noqa: BLE001
@@ -644,8 +647,8 @@ class FirmwareLoop:
             return out, self.supervisor.zero(now, str(exc))
         self._output_valid = bool(out.valid)
         if not self._output_valid:
-            self._invalid_reason = next((str(k)[8:] for k in out.diagnostics
-                                         if str(k).startswith("invalid_")), None)
+            reason = out.invalid_reason
+            self._invalid_reason = None if reason is None else reason.value
         if out.fault:
             self._fault(now, f"controller: {out.fault}")
             return out, self.supervisor.zero(now, out.fault)
@@ -740,8 +743,8 @@ class FirmwareLoop:
         /tt1d/counters message of the record. Returns `counter_totals`."""
         self._next_sample = now + COUNTER_PERIOD_S - 1e-9
         totals = self.counter_totals()
-        source = {k[8:]: v for k, v in totals.items() if k.startswith("bearing.")}
-        self._source_bad = sum(bad_frames_by_reason(source).values())
+        source = self._source_bad_frames()
+        self._source_bad = sum(source.values())
         self._samples.append((now, self._bad_counts(source)))
         if self.record is not None:
             try:
