@@ -27,6 +27,7 @@ import os
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -41,7 +42,7 @@ from firmware_py.app.live import LiveServer  # noqa: E402
 from firmware_py.core.clock import SimClock  # noqa: E402
 from firmware_py.runtime.mcap_record import McapRecord  # noqa: E402
 from firmware_py.runtime.records import MCAP_FLUSH_INTERVAL  # noqa: E402
-from firmware_py.runtime.snapshot import LoopProbe  # noqa: E402
+from firmware_py.runtime.snapshot import CycleSnapshot  # noqa: E402
 
 GOAL_MS = 0.2
 
@@ -60,9 +61,10 @@ class Capture:
     lost = None            # `RunRecord.lost`: never
     stop_on_loss = True
 
-    def __init__(self):
+    def __init__(self, truth):
         self.items: list[tuple] = []
-        self.probe: LoopProbe | None = None
+        self.truth = truth            # () -> the true pose, as `RunRecord.attach` takes it
+        self.origin: float | None = None
 
     def counter_snapshot(self) -> dict[str, int]:
         return {}
@@ -70,12 +72,15 @@ class Capture:
     def counter_sample(self, t: float, counters: dict) -> None:
         self.items.append(("counters", {"t": t, "counters": dict(counters)}, None))
 
-    def cycle(self, row: dict) -> None:
-        self.items.append(("cycle", row, self.probe()))
+    def begin(self, origin: float) -> None:
+        self.origin = origin
+
+    def cycle(self, row: dict, snapshot: CycleSnapshot) -> None:
+        self.items.append(("cycle", row, replace(snapshot, truth=self.truth())))
 
     def event(self, t: float, kind: str, message: str, **fields) -> None:
         self.items.append(("event", {"t": t, "kind": kind, "message": message, **fields},
-                           self.probe.origin))
+                           self.origin))
 
     def close(self, summary: dict) -> None:
         self.closed = True
@@ -86,8 +91,7 @@ def capture(duration: float, rate: float, seed: int = 0) -> tuple[list[tuple], t
     bench = _bench_loop()
     clock = SimClock()
     built = bench.build(clock, duration, rate, 0.0, seed, record=False)
-    cap = Capture()
-    cap.probe = LoopProbe(built.loop, truth=built.transport.truth)
+    cap = Capture(built.transport.truth)
     built.loop.record = cap
     built.loop.run(max_cycles=int(round(duration * rate)))
     return cap.items, built.transport.landmarks

@@ -3,10 +3,13 @@ or matplotlib; data comes from the package, not from the checkout."""
 
 from __future__ import annotations
 
+import ast
 import json
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -30,6 +33,63 @@ def test_runtime_and_core_load_no_driver_simulator_or_heavy_library():
                           "firmware_py.core.control")
     assert _loaded(mods, ("hil_sim", "firmware_py.vision", "firmware_py.app") + HEAVY) == []
     assert _loaded(mods, ("drivers",)) == []
+
+
+def package_imports(package: str) -> dict[str, set[str]]:
+    """Each module of ``package`` (dotted, e.g. "firmware_py.runtime") -> the modules of the
+    same package it imports anywhere in its source (``TYPE_CHECKING`` blocks and functions
+    included: a cycle there is a cycle of the design too)."""
+    directory = ROOT.joinpath(*package.split("."))
+    names = {p.stem for p in directory.glob("*.py") if p.stem != "__init__"}
+    graph: dict[str, set[str]] = {}
+    for name in names:
+        imported: set[str] = set()
+        for node in ast.walk(ast.parse((directory / f"{name}.py").read_text("utf-8"))):
+            if isinstance(node, ast.Import):
+                imported |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                base = package if node.level else (node.module or "")
+                if node.level and node.module:
+                    base = f"{package}.{node.module}"
+                imported.add(base)
+                imported |= {f"{base}.{a.name}" for a in node.names}
+        graph[name] = {m.split(".")[len(package.split("."))] for m in imported
+                       if m.startswith(package + ".")} & (names - {name})
+    return graph
+
+
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The cycles a depth-first walk of ``graph`` meets (each as a closed path)."""
+    cycles: list[list[str]] = []
+    state: dict[str, str] = {}
+
+    def visit(node: str, path: list[str]) -> None:
+        state[node] = "open"
+        for nxt in sorted(graph[node]):
+            if state.get(nxt) == "open":
+                cycles.append(path[path.index(nxt):] + [nxt])
+            elif nxt not in state:
+                visit(nxt, path + [nxt])
+        state[node] = "done"
+
+    for node in sorted(graph):
+        if node not in state:
+            visit(node, [node])
+    return cycles
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    assert import_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [
+        ["a", "b", "c", "a"]]
+    assert import_cycles({"a": {"b"}, "b": set()}) == []
+
+
+@pytest.mark.parametrize("package", ["firmware_py.runtime", "firmware_py.core"])
+def test_no_module_of_the_runtime_or_the_core_imports_in_a_cycle(package):
+    graph = package_imports(package)
+    assert "records" in graph.get("loop", {"records"})   # the walk sees the imports
+    assert sum(map(len, graph.values())) > 5
+    assert import_cycles(graph) == []
 
 
 def test_reading_a_configuration_loads_only_section_schemas():

@@ -22,7 +22,6 @@ from firmware_py.core.control import ControlOutput
 from firmware_py.core.ports import BaseDriver, BearingSource
 from firmware_py.core.reasons import InvalidReason
 from firmware_py.core.robot import RobotConfig
-from firmware_py.runtime.loop import hold_kind
 from firmware_py.runtime.mcap_read import read_mcap
 from firmware_py.runtime.phases import Phase
 from firmware_py.runtime.records import RunRecord
@@ -152,8 +151,6 @@ def test_the_loop_counts_its_own_rejections_overruns_and_holds_by_cause():
     assert own["bad_frames"] == own["bad_frames_type"] == 1
     assert own["holds"] == own["holds_stale_frames"] == 1
     assert rig.loop.counter_totals()["loop.bad_frames_type"] == 1
-    assert hold_kind("7 inliers < 8 for 1.2 s") == "few_inliers"
-    assert hold_kind("stop requested: SIGTERM") == "stop"
 
 
 # --------------------------------------------------------------------------- drivers

@@ -104,9 +104,9 @@ def run_sim(tmp_path, cycles: int, **transport):
     poses = []
     orig = rec.cycle
 
-    def cycle(row):
+    def cycle(row, snapshot=None):
         poses.append(built.transport.truth())
-        orig(row)
+        orig(row, snapshot)
 
     rec.cycle = cycle
     built.loop.run(max_cycles=cycles)
@@ -295,8 +295,7 @@ def test_a_failing_probe_or_publisher_costs_the_mcap_detail_not_the_csv(tmp_path
     def broken():
         raise RuntimeError("probe broke")
 
-    broken.origin = 0.0
-    rec.attach(broken)
+    rec.attach(truth=broken)                                 # the true pose's probe
     built.loop.run(max_cycles=20)
     assert len(read_telemetry(rec.path)["t"]) == 20
     cols, _ = read_mcap_telemetry(rec.path)

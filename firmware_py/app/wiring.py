@@ -45,7 +45,7 @@ from firmware_py.core.schema import ConfigError
 from firmware_py.core.views import REFERENCE_FRAMES, average_frames
 from firmware_py.runtime.loop import CycleResult, FirmwareLoop
 from firmware_py.runtime.records import RunRecord
-from firmware_py.runtime.snapshot import ImageTap, LoopProbe
+from firmware_py.runtime.snapshot import ImageTap
 from firmware_py.runtime.supervisor import Supervisor
 from firmware_py.vision.target_view import TargetViewError, load_target_view
 
@@ -179,9 +179,9 @@ def build_loop(cfg: Tt1dConfig, *, clock: Clock | None = None,
     `RunRecord` to use), e-stop
     file input, and the `FirmwareLoop` tying them together. ``source`` / ``target``
     replace the transport's bearing source (closed) and target view: the rendered camera
-    and the view taught from it (`tt1d hil --camera rendered`). The record's MCAP gets a
-    `LoopProbe` of the loop: ``truth`` (the true pose for the record only, default the
-    transport's), ``images`` (the camera's `ImageTap`) with ``image_encoder`` (JPEG).
+    and the view taught from it (`tt1d hil --camera rendered`). The record's MCAP gets,
+    beside the loop's snapshots, ``truth`` (the true pose for the record only, default the
+    transport's) and ``images`` (the camera's `ImageTap`) with ``image_encoder`` (JPEG).
     ``observer`` sees every cycle's `CycleResult` (`FirmwareLoop`)."""
     clock = clock or make_clock(cfg)
     transport = transport or build_transport(cfg, clock)
@@ -212,6 +212,6 @@ def build_loop(cfg: Tt1dConfig, *, clock: Clock | None = None,
                         target=transport.target, clock=clock, estimator=estimator,
                         record=rec, estops=estops, observer=observer)
     if rec is not None:
-        rec.attach(LoopProbe(loop, truth=truth or transport.truth, images=images),
+        rec.attach(truth=truth or transport.truth, images=images,
                    landmarks=transport.landmarks, image_encoder=image_encoder)
     return Built(loop=loop, transport=transport, record=rec)

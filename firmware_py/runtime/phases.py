@@ -16,6 +16,8 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from firmware_py.core.reasons import FaultReason, HoldReason
+
 log = logging.getLogger("tt1d.phases")
 
 
@@ -58,12 +60,14 @@ class PhaseError(RuntimeError):
 
 @dataclass(frozen=True)
 class Transition:
-    """t: loop time, s; cause: why (human readable)."""
+    """t: loop time, s; cause: why (human readable); reason: why, typed, for a hold or a
+    fault (None for other transitions)."""
 
     t: float
     source: Phase
     target: Phase
     cause: str
+    reason: HoldReason | FaultReason | None = None
 
 
 def allowed(source: Phase, target: Phase) -> bool:
@@ -94,8 +98,10 @@ class PhaseMachine:
         self._on_transition = on_transition
         self.origin = 0.0  # loop time of the run start, s (for log messages)
 
-    def go(self, target: Phase, t: float, cause: str) -> Transition | None:
-        """Move to `target` (no-op when already there); raises PhaseError if not allowed."""
+    def go(self, target: Phase, t: float, cause: str,
+           reason: HoldReason | FaultReason | None = None) -> Transition | None:
+        """Move to `target` (no-op when already there) for ``cause`` (and its typed
+        ``reason``); raises PhaseError if not allowed."""
         target = Phase(target)
         if target is self.phase:
             return None
@@ -105,7 +111,7 @@ class PhaseMachine:
             self.resume_phase = self.phase if self.phase in ACTIVE else None
         elif self.phase is Phase.HOLD or target in (Phase.FAULT, Phase.IDLE):
             self.resume_phase = None
-        tr = Transition(float(t), self.phase, target, str(cause))
+        tr = Transition(float(t), self.phase, target, str(cause), reason)
         self.phase = target
         self.history.append(tr)
         log.info("phase %s -> %s at t=%.3f s: %s", tr.source, tr.target, tr.t - self.origin,

@@ -8,9 +8,10 @@
                          the true pose and the scene (`firmware_py.runtime.mcap_record`)
         summary.json     result, final phase, fault cause, timing statistics
 
-The loop never waits on the disk: `RunRecord.cycle` puts the row (and the cycle's
-`CycleSnapshot` from the attached probe) on a bounded queue (`QUEUE_SIZE` items) and a
-writer thread writes the CSV row and the MCAP messages; the thread flushes and fsyncs the
+The loop never waits on the disk: `RunRecord.cycle` puts the row and the cycle's
+`CycleSnapshot` (pushed by the loop, completed with the true pose and camera image of
+`RunRecord.attach`) on a bounded queue (`QUEUE_SIZE` items) and a writer thread writes
+the CSV row and the MCAP messages; the thread flushes and fsyncs the
 telemetry at least every `flush_interval` s, so a crash or power loss loses at most about
 that much of the CSV (of the MCAP: its open chunk, at most `MCAP_FLUSH_INTERVAL` s).
 Events are rare and written (and flushed) at once to events.jsonl, and queued for the
@@ -44,6 +45,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Literal
 
@@ -52,7 +54,7 @@ import yaml
 
 from firmware_py.core.tensor import TensorError, TensorEstimate, normalize
 from firmware_py.runtime.mcap_record import MCAP_NAME, McapRecord
-from firmware_py.runtime.snapshot import CycleProbe
+from firmware_py.runtime.snapshot import CycleProbe, CycleSnapshot, ImageTap, Pose
 from firmware_py.runtime.telemetry_channels import TENSOR_NAMES
 
 log = logging.getLogger("tt1d.records")
@@ -184,8 +186,8 @@ class RunRecord:
     opener:  ``opener(path, mode)`` opens telemetry.csv, events.jsonl and run.mcap
              (default `open_record_file`).
     `writer_cpu_s` is the CPU time (s) the writer thread used, once it ended (`close`).
-    Call `attach` with the loop's probe to give the MCAP the bearings, the estimate, the
-    supervisor's state and the true pose of each cycle."""
+    The loop calls `begin` when its run starts and `cycle` with each cycle's row and
+    `CycleSnapshot`; `attach` adds the true pose, camera images and the scene."""
 
     def __init__(self, path: Path, config: dict | None, *, flush_interval: float = 1.0,
                  threaded: bool = True, mcap: bool = True, wall_ns: int | None = None,
@@ -219,6 +221,9 @@ class RunRecord:
             except OSError as exc:   # the disk is full already: the record is lost
                 self._write_failed(exc)
         self._probe: CycleProbe | None = None
+        self._truth: Callable[[], Pose | None] | None = None
+        self._images: ImageTap | None = None
+        self._origin: float | None = None
         self._telemetry_failed = False
         self._lock = threading.Lock()          # the CSV and the MCAP's flush
         self._events_lock = threading.Lock()   # events.jsonl (written by the loop thread)
@@ -259,11 +264,20 @@ class RunRecord:
                     continue
         raise OSError(f"cannot create a run directory under {root}")
 
-    def attach(self, probe: CycleProbe, *, landmarks=None, image_encoder=None) -> None:
-        """Take a `CycleSnapshot` from ``probe`` (`snapshot.LoopProbe`) at every cycle;
-        ``landmarks``: (ids, points (n, 2) m) of a simulated world for the MCAP scene;
-        ``image_encoder``: grey image -> JPEG bytes, for the probe's camera images."""
-        self._probe = probe
+    def attach(self, probe: CycleProbe | None = None, *,
+               truth: Callable[[], Pose | None] | None = None, images: ImageTap | None = None,
+               landmarks=None, image_encoder=None) -> None:
+        """What the MCAP takes beside the loop's snapshots: ``truth`` () -> the true pose
+        (m, m, rad) or None, each cycle; ``images``: the camera's `ImageTap` (its newest
+        image, encoded by ``image_encoder``: grey image -> JPEG bytes); ``landmarks``:
+        (ids, points (n, 2) m) of a simulated world for the scene. ``probe``: a snapshot
+        per cycle for a writer that does not push them (`CycleProbe`)."""
+        if probe is not None:
+            self._probe = probe
+        if truth is not None:
+            self._truth = truth
+        if images is not None:
+            self._images = images
         if self.telemetry is None:
             return
         if landmarks is not None:
@@ -321,17 +335,23 @@ class RunRecord:
                            f"items full)", f"{self.counters[what]} rows dropped so far")
 
     # ------------------------------------------------------------------ writing
-    def cycle(self, row: dict) -> None:
-        """Record one loop cycle (a dict keyed by `TELEMETRY_COLUMNS`). Never blocks."""
+    def begin(self, origin: float) -> None:
+        """The run started at loop-clock time ``origin`` (s): events are placed on the
+        MCAP's time relative to it."""
+        self._origin = float(origin)
+
+    def cycle(self, row: dict, snapshot: CycleSnapshot | None = None) -> None:
+        """Record one loop cycle: a dict keyed by `TELEMETRY_COLUMNS` and its
+        `CycleSnapshot` (None: the attached probe's, if any). Never blocks."""
         if self.closed:
             return
         if self._failed:
             self.counters["unrecorded_rows"] += 1
             return
         snap = None
-        if self._probe is not None and self.telemetry is not None:
+        if self.telemetry is not None:
             try:
-                snap = self._probe()
+                snap = self._complete(snapshot)
             except Exception:  # noqa: BLE001 - the CSV row is recorded whatever the probe does
                 self._telemetry_error("the cycle probe failed")
         item = ("cycle", row, snap)
@@ -339,6 +359,19 @@ class RunRecord:
             self._put(item, "dropped_rows")
         else:
             self._guarded(self._write, item)
+
+    def _complete(self, snapshot: CycleSnapshot | None) -> CycleSnapshot | None:
+        """``snapshot`` (or the probe's) with the true pose and the newest image."""
+        snap = snapshot if snapshot is not None or self._probe is None else self._probe()
+        if snap is None or (self._truth is None and self._images is None):
+            return snap
+        return replace(snap, truth=None if self._truth is None else self._truth(),
+                       image=None if self._images is None else self._images.latest)
+
+    def _event_origin(self) -> float | None:
+        if self._origin is not None or self._probe is None:
+            return self._origin
+        return self._probe.origin
 
     def event(self, t: float, kind: str, message: str, **fields) -> None:
         """Append one event (kind: e.g. "phase", "fault", "overrun") and flush it."""
@@ -350,7 +383,7 @@ class RunRecord:
             if not self._guarded(self._write_event, line):
                 return
         if self.telemetry is not None:
-            item = ("event", rec, None if self._probe is None else self._probe.origin)
+            item = ("event", rec, self._event_origin())
             if self._queue is not None:
                 self._put(item, "dropped_items")
             else:

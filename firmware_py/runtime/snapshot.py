@@ -1,24 +1,22 @@
 """What the run record takes from a cycle beside its telemetry row: the bearing frames,
 the estimate, the supervisor's state, the true pose and a camera image.
 
-`LoopProbe` is called on the loop thread by `RunRecord.cycle` and only collects
-references (frames, estimates and captured images are immutable), so it costs a few
-microseconds; everything else (triplets, messages, JPEG) happens on the record's writer
-thread. `ImageTap` keeps the newest image of a camera for the record.
+The loop pushes one `CycleSnapshot` per cycle with the row (`RunRecord.cycle`); it holds
+only references (frames, estimates and captured images are immutable), so it costs a few
+microseconds on the loop thread; everything else (triplets, messages, JPEG) happens on
+the record's writer thread. The true pose and the camera image come from callables the
+app gives the record (`RunRecord.attach`), never from the loop. `ImageTap` keeps the
+newest image of a camera for the record.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import Protocol
 
 from firmware_py.core.frames import BearingFrame
 from firmware_py.core.ports import CapturedFrame, FrameGrabber
 from firmware_py.core.tensor import TensorEstimate
-
-if TYPE_CHECKING:  # the loop imports the record; the probe only reads its attributes
-    from firmware_py.runtime.loop import FirmwareLoop
 
 Pose = tuple[float, float, float]
 
@@ -29,8 +27,10 @@ class CycleSnapshot:
 
     frame, initial, target: current view, view 1 and view 3 (None until known).
     estimate:   the estimate in use (None: none).
+    fault, stop_cause: the supervisor's latched fault, the stop request (None: none).
+    source_status, source_reason, base_ready, base_error: the inputs' state.
     truth:      the true pose (simulation and HIL only), image: the newest camera image.
-    counters:   bad frames, overruns and missed deadlines so far."""
+    bad_frames, overruns, missed_deadlines: counts so far."""
 
     frame: BearingFrame | None = None
     initial: BearingFrame | None = None
@@ -50,8 +50,9 @@ class CycleSnapshot:
 
 
 class CycleProbe(Protocol):
-    """What `RunRecord.attach` takes: a snapshot per call, and ``origin``, the loop-clock
-    time (s) the run started at (None before), to place events on the record's time."""
+    """A source of snapshots for a writer that does not push them (`RunRecord.attach`):
+    a snapshot per call, and ``origin``, the time (s) its run started at (None before),
+    to place events on the record's time."""
 
     @property
     def origin(self) -> float | None: ...
@@ -74,32 +75,3 @@ class ImageTap(FrameGrabber):
 
     def close(self) -> None:
         self.grabber.close()
-
-
-class LoopProbe:
-    """Snapshots of a `FirmwareLoop` (read-only). ``truth``: () -> true pose or None;
-    ``images``: an `ImageTap` (vision mode)."""
-
-    def __init__(self, loop: FirmwareLoop, truth: Callable[[], Pose | None] | None = None,
-                 images: ImageTap | None = None):
-        self.loop = loop
-        self.truth = truth
-        self.images = images
-
-    @property
-    def origin(self) -> float | None:
-        """Loop-clock time (s) the run started at (None before)."""
-        return self.loop.t_start
-
-    def __call__(self) -> CycleSnapshot:
-        loop = self.loop
-        fb = loop.feedback
-        return CycleSnapshot(
-            frame=loop.frame, initial=loop.initial, target=loop.target,
-            estimate=loop.estimate, fault=loop.supervisor.fault, stop_cause=loop.stop_cause,
-            source_status=loop.source.status, source_reason=loop.source.reason,
-            base_ready=None if fb is None else bool(fb.ready),
-            base_error=None if fb is None else fb.error, bad_frames=loop.bad_frames,
-            overruns=loop.overruns, missed_deadlines=loop.missed_deadlines,
-            truth=None if self.truth is None else self.truth(),
-            image=None if self.images is None else self.images.latest)

@@ -1,44 +1,54 @@
 """Safety supervisor: the only path from the controller to the base driver.
 
-Per cycle the loop asks the supervisor three things:
+Per cycle the loop asks the supervisor, once each, in this order:
 
 1. `assess`: given the inputs of the cycle (frame age, estimate, base feedback,
    e-stop, elapsed time) should the robot run, hold (zero command, resumable) or fault
-   (zero command, latched until `reset`)?
-2. `step_controller`: call the controller; any exception becomes a latched fault and
-   a zero command, it never propagates.
-3. `filter`: turn the controller's output into the command actually sent: zero when
-   the output is invalid or not finite, else clamped to the velocity limits and
-   scaled (keeping the curvature) so that no wheel exceeds ``max_wheel_speed``, then
-   rate-limited by the acceleration limits (ros2 diff_drive_controller names:
-   ``linear.x.max_velocity``, ``linear.x.max_acceleration``, ``angular.z.*``); the
-   acceleration limit comes last so that it holds on every cycle.
+   (zero command, latched until `reset`)? The `Verdict` carries a typed reason
+   (`HoldReason`, `FaultReason`) beside its text.
+2. `step_controller` (when running): call the controller; any exception becomes a
+   latched fault and a zero command, it never propagates.
+3. `command`: the command actually sent: zero when the loop stops the robot (hold,
+   fault, stop, arming, done), else `filter`: zero when the output is invalid or not
+   finite, else clamped to the velocity limits and scaled (keeping the curvature) so
+   that no wheel exceeds ``max_wheel_speed``, then rate-limited by the acceleration
+   limits (ros2 diff_drive_controller names: ``linear.x.max_velocity``,
+   ``linear.x.max_acceleration``, ``angular.z.*``); the acceleration limit comes last so
+   that it holds on every cycle.
+
+Faults the loop detects itself (a driver or the bearing source raising, a lost record,
+a controller phase going back) are latched with `trip` and a `FaultReason`.
 
 Safety stops (hold, fault, invalid output) are an immediate zero: they bypass the
 acceleration limit on purpose (the base's own deceleration applies), so that a zero
 command is on its way within the cycle that detected the problem.
 
-Triggers and what they do (times in s, loop clock):
+Triggers and what they do (times in s, loop clock; reason: the `FaultReason` or
+`HoldReason` member):
 
-==========================  =====  ===============================================
-trigger                     kind   condition
-==========================  =====  ===============================================
-e-stop input                fault  any e-stop input active
-base error                  fault  ``BaseFeedback.error`` set (ignored while arming:
-                                   the arming sequence clears errors)
-missing feedback            fault  ``now - BaseFeedback.last_rx > feedback_timeout``
-                                   (after arming)
-driver exception            fault  the driver raised (reported by the loop)
-controller exception        fault  the controller raised
-max run time                fault  ``now - start > max_run_time``
-arming timeout              fault  base not ready ``arm_timeout`` after start
-hold too long               fault  hold lasted more than ``max_hold_time``
-stale frames                hold   newest frame older than ``max_frame_age``
-bad estimate                hold   no estimate, untrustworthy (outside bootstrap),
-                                   fewer than ``min_inliers`` inliers or an invalid
-                                   controller output, for longer than
-                                   ``estimate_timeout``
-==========================  =====  ===============================================
+========================  =====  ======================  =================================
+trigger                   kind   reason                  condition
+========================  =====  ======================  =================================
+e-stop input              fault  ESTOP                   any e-stop input active (or failing)
+base error                fault  BASE_ERROR              ``BaseFeedback.error`` set (ignored
+                                                         while arming: arming clears errors)
+missing feedback          fault  NO_FEEDBACK,            ``now - BaseFeedback.last_rx >
+                                 FEEDBACK_LOST           feedback_timeout`` (after arming)
+base no longer ready      fault  BASE_NOT_READY          ``BaseFeedback.ready`` false
+driver exception          fault  DRIVER_FAILED           the driver raised (the loop trips)
+controller exception      fault  CONTROLLER_EXCEPTION    the controller raised
+max run time              fault  MAX_RUN_TIME            ``now - start > max_run_time``
+arming timeout            fault  ARM_TIMEOUT             base not ready ``arm_timeout``
+                                                         after start
+hold too long             fault  HOLD_TOO_LONG           hold lasted > ``max_hold_time``
+stale frames              hold   STALE_FRAMES            newest frame older than
+                                                         ``max_frame_age``
+bad estimate              hold   NO_ESTIMATE,            no estimate, fewer than
+                                 FEW_INLIERS,            ``min_inliers`` inliers,
+                                 UNTRUSTWORTHY,          untrustworthy (outside bootstrap)
+                                 OUTPUT_INVALID          or an invalid controller output,
+                                                         for longer than ``estimate_timeout``
+========================  =====  ======================  =================================
 
 A hold ends (the run resumes) once frames are fresh and the estimate is usable
 continuously for ``hold_recovery_time``.
@@ -56,6 +66,7 @@ from pydantic import BaseModel, Field
 from firmware_py.core.control import Controller, ControlResult
 from firmware_py.core.kinematics import clamp, slew, wheel_speeds
 from firmware_py.core.ports import BaseFeedback
+from firmware_py.core.reasons import FaultReason, HoldReason
 from firmware_py.core.robot import RobotConfig
 from firmware_py.core.schema import STRICT, SafePath
 from firmware_py.core.tensor import TensorEstimate
@@ -93,10 +104,12 @@ class SupervisorConfig(BaseModel):
 # ----------------------------------------------------------------------------- verdicts
 @dataclass(frozen=True)
 class Verdict:
-    """action: "run", "hold" or "fault"; cause: why (empty when running)."""
+    """action: "run", "hold" or "fault" (the loop adds "stop"); cause: why, for a person
+    (empty when running); reason: why, typed (None when running)."""
 
-    action: Literal["run", "hold", "fault"]
+    action: Literal["run", "hold", "fault", "stop"]
     cause: str = ""
+    reason: HoldReason | FaultReason | None = None
 
 
 RUN = Verdict("run")
@@ -114,19 +127,20 @@ class Command:
     zero_cause: str = ""
 
 
-def estimate_usable(estimate: TensorEstimate | None, phase: Phase,
-                    min_inliers: int) -> tuple[bool, str]:
-    """(usable, reason). In bootstrap an untrustworthy estimate is expected (no baseline
-    yet), so only its presence and inlier count matter there. An estimate without
-    triplets (a metric one) has no inlier count to judge."""
+def unusable_estimate(estimate: TensorEstimate | None, phase: Phase,
+                      min_inliers: int) -> tuple[HoldReason, str] | None:
+    """(reason, text) when the estimate is not usable, None when it is. In bootstrap an
+    untrustworthy estimate is expected (no baseline yet), so only its presence and
+    inlier count matter there. An estimate without triplets (a metric one) has no
+    inlier count to judge."""
     if estimate is None:
-        return False, "no estimate"
+        return HoldReason.NO_ESTIMATE, "no estimate"
     n = estimate.n_inliers
     if estimate.inliers.size and n < min_inliers:
-        return False, f"{n} inliers < {min_inliers}"
+        return HoldReason.FEW_INLIERS, f"{n} inliers < {min_inliers}"
     if not estimate.trustworthy and phase is not Phase.BOOTSTRAP:
-        return False, "estimate untrustworthy"
-    return True, ""
+        return HoldReason.UNTRUSTWORTHY, "estimate untrustworthy"
+    return None
 
 
 class Supervisor:
@@ -144,7 +158,8 @@ class Supervisor:
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
         """Clear a latched fault and all timers (the run starts over from idle)."""
-        self.fault: str | None = None
+        self.fault: str | None = None                   # the latched fault, for a person
+        self.fault_reason: FaultReason | None = None    # and its reason
         self.start: float | None = None
         self._bad_since: float | None = None
         self._good_since: float | None = None
@@ -157,12 +172,15 @@ class Supervisor:
         """The run starts (arming begins): run time and arming timeout count from here."""
         self.start = float(now)
 
-    def trip(self, cause: str) -> Verdict:
-        """Latch a fault (the first cause wins)."""
+    def trip(self, reason: FaultReason, cause: str) -> Verdict:
+        """Latch a fault: ``reason`` and its text ``cause`` (the first fault wins)."""
         if self.fault is None:
-            self.fault = str(cause)
+            self.fault, self.fault_reason = str(cause), FaultReason(reason)
             log.error("fault: %s", cause)
-        return Verdict("fault", self.fault)
+        return self._latched()
+
+    def _latched(self) -> Verdict:
+        return Verdict("fault", self.fault or "", self.fault_reason)
 
     # ------------------------------------------------------------------ assess
     def assess(self, now: float, phase: Phase, *, frame_age: float | None,
@@ -172,36 +190,39 @@ class Supervisor:
         """Decide run / hold / fault for this cycle (see the module table)."""
         cfg = self.config
         if self.fault is not None:
-            return Verdict("fault", self.fault)
+            return self._latched()
         if estop:
-            return self.trip(f"e-stop: {estop}")
+            return self.trip(FaultReason.ESTOP, f"e-stop: {estop}")
         if phase in (Phase.IDLE, Phase.DONE):
             return RUN
         start = now if self.start is None else self.start
         if cfg.max_run_time is not None and now - start > cfg.max_run_time:
-            return self.trip(f"max run time {cfg.max_run_time:g} s exceeded")
+            return self.trip(FaultReason.MAX_RUN_TIME,
+                             f"max run time {cfg.max_run_time:g} s exceeded")
         if phase is Phase.ARMING:
             if (feedback is None or not feedback.ready) and now - start > cfg.arm_timeout:
                 why = f" (base error: {feedback.error})" if feedback and feedback.error else ""
-                return self.trip(f"base not ready after arm_timeout {cfg.arm_timeout:g} s{why}")
+                return self.trip(FaultReason.ARM_TIMEOUT, f"base not ready after arm_timeout "
+                                                          f"{cfg.arm_timeout:g} s{why}")
             return RUN
         if feedback is None:
-            return self.trip("no base feedback")
+            return self.trip(FaultReason.NO_FEEDBACK, "no base feedback")
         if feedback.error:
-            return self.trip(f"base error: {feedback.error}")
+            return self.trip(FaultReason.BASE_ERROR, f"base error: {feedback.error}")
         if feedback.last_rx is None or now - feedback.last_rx > cfg.feedback_timeout:
             age = "never" if feedback.last_rx is None else f"{now - feedback.last_rx:.3f} s ago"
-            return self.trip(f"base feedback lost (last message {age}, "
-                             f"feedback_timeout {cfg.feedback_timeout:g} s)")
+            return self.trip(FaultReason.FEEDBACK_LOST, f"base feedback lost (last message "
+                             f"{age}, feedback_timeout {cfg.feedback_timeout:g} s)")
         if not feedback.ready:
-            return self.trip("base no longer ready")
+            return self.trip(FaultReason.BASE_NOT_READY, "base no longer ready")
 
         # hold conditions
         judged = resume_phase if phase is Phase.HOLD and resume_phase else phase
         fresh = frame_age is not None and frame_age <= self.max_frame_age
-        usable, why = estimate_usable(estimate, judged, cfg.min_inliers)
-        if usable and not output_valid and phase is not Phase.HOLD:
-            usable, why = False, "controller output invalid"
+        problem = unusable_estimate(estimate, judged, cfg.min_inliers)
+        if problem is None and not output_valid and phase is not Phase.HOLD:
+            problem = HoldReason.OUTPUT_INVALID, "controller output invalid"
+        usable = problem is None
         if usable:
             self._bad_since = None
         elif self._bad_since is None:
@@ -215,21 +236,24 @@ class Supervisor:
             if self._hold_since is None:
                 self._hold_since = now
             if cfg.max_hold_time is not None and now - self._hold_since > cfg.max_hold_time:
-                return self.trip(f"hold lasted more than max_hold_time {cfg.max_hold_time:g} s")
+                return self.trip(FaultReason.HOLD_TOO_LONG,
+                                 f"hold lasted more than max_hold_time {cfg.max_hold_time:g} s")
             if resume_phase is None:
-                return Verdict("hold", "cannot resume")
+                return Verdict("hold", "cannot resume", HoldReason.NO_RESUME_PHASE)
             if self._good_since is not None and now - self._good_since >= cfg.hold_recovery_time:
                 self._hold_since = None
                 return RUN
-            return Verdict("hold", "waiting for fresh frames and a usable estimate")
+            return Verdict("hold", "waiting for fresh frames and a usable estimate",
+                           HoldReason.RECOVERING)
         self._hold_since = None
         if not fresh:
             age = "no frame yet" if frame_age is None else f"newest frame {frame_age:.3f} s old"
             return Verdict("hold", f"stale frames ({age} > max_frame_age "
-                                   f"{self.max_frame_age:g} s)")
-        if self._bad_since is not None and now - self._bad_since > cfg.estimate_timeout:
+                                   f"{self.max_frame_age:g} s)", HoldReason.STALE_FRAMES)
+        if problem is not None and now - self._bad_since > cfg.estimate_timeout:
+            reason, why = problem
             return Verdict("hold", f"{why} for {now - self._bad_since:.3f} s "
-                                   f"(> estimate_timeout {cfg.estimate_timeout:g} s)")
+                                   f"(> estimate_timeout {cfg.estimate_timeout:g} s)", reason)
         return RUN
 
     # ------------------------------------------------------------------ controller
@@ -240,10 +264,19 @@ class Supervisor:
             return controller.step(t, estimate)
         except Exception as exc:  # the point: nothing gets past here
             log.exception("controller raised")
-            self.trip(f"controller exception: {type(exc).__name__}: {exc}")
+            self.trip(FaultReason.CONTROLLER_EXCEPTION,
+                      f"controller exception: {type(exc).__name__}: {exc}")
             return None
 
     # ------------------------------------------------------------------ command
+    def command(self, now: float, output: ControlResult | None,
+                zero_cause: str | None = None) -> Command:
+        """This cycle's command: zero for ``zero_cause`` (the loop stops the robot: hold,
+        fault, stop, arming, done), else the limited `filter` of ``output``."""
+        if zero_cause is not None:
+            return self.zero(now, zero_cause)
+        return self.filter(now, output)
+
     def zero(self, now: float, cause: str, v_cmd: float = 0.0, w_cmd: float = 0.0) -> Command:
         """An immediate zero command; the rate limiter restarts from rest."""
         self._v = self._w = 0.0

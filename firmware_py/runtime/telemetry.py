@@ -325,7 +325,8 @@ class TelemetryPublisher:
         if kind == "phase":
             self._log("/tt1d/phase", _json({"t": rel, "from": event.get("source"),
                                             "to": event.get("target"),
-                                            "cause": event.get("cause")}), ns)
+                                            "cause": event.get("cause"),
+                                            "reason": event.get("reason")}), ns)
 
     def close(self) -> None:
         """Close the channels (live clients see them unadvertised)."""

@@ -101,7 +101,9 @@ COUNTERS = {"type": "object", "title": "tt1d.Counters",
 
 PHASE = {"type": "object", "title": "tt1d.Phase", "description": "a phase transition",
          "properties": {"t": _doc(NUMBER, "loop time since the run started, s"),
-                        "from": STRING, "to": STRING, "cause": STRING}}
+                        "from": STRING, "to": STRING, "cause": STRING,
+                        "reason": _doc(STRING, "why, typed: a HoldReason or FaultReason "
+                                               "value (null for other transitions)")}}
 
 BEARINGS = {"type": "object", "title": "tt1d.Bearings",
             "description": "the current bearing frame",
