@@ -32,6 +32,7 @@ from firmware_py.app.wiring import build_loop, build_transport
 from firmware_py.core.angles import wrap
 from firmware_py.core.clock import SimClock
 from firmware_py.core.control import LAW_CODES
+from firmware_py.core.reasons import FaultReason, InvalidReason
 from firmware_py.core.schema import STRICT, ConfigError
 from firmware_py.core.tensor import TensorError, metric_tensor, normalize
 from firmware_py.runtime.loop import CycleResult, LoopResult
@@ -117,8 +118,10 @@ class SimulationResult:
     """Summary of one run (poses m, m, rad; times s).
 
     result: the loop's ("done", "fault", "stopped", "error"); fault: the supervisor's
-    latched fault ("" when none); stop_cause: why a stopped run stopped ("" when it did
-    not: the duration or the wall-time limit); phase_durations: loop time per phase;
+    latched fault ("" when none), fault_reason its `FaultReason`; controller_fault: the
+    controller's own `ControlResult.fault` when it faulted (a phase bound); stop_cause:
+    why a stopped run stopped ("" when it did not: the duration or the wall-time limit);
+    phase_durations: loop time per phase;
     invalid_cycles: controller outputs that were invalid; estimate_failures: cycles of an
     active phase without an estimate; max_speed, max_turn_rate: largest |v| (m/s) and |w|
     (rad/s) sent to the base; last_phase: the last active phase; last_invalid: why the
@@ -144,11 +147,13 @@ class SimulationResult:
     rate_hz: float
     result: str = ""
     fault: str = ""
+    fault_reason: FaultReason | None = None
+    controller_fault: str = ""
     stop_cause: str = ""
     max_speed: float = 0.0
     max_turn_rate: float = 0.0
     last_phase: str = ""
-    last_invalid: str | None = None
+    last_invalid: InvalidReason | None = None
     counters: dict[str, int] = field(default_factory=dict, repr=False)
     record_dir: str | None = None
     trace: Trace | None = field(default=None, repr=False)
@@ -178,6 +183,7 @@ class SimulationResult:
             "max_turn_rate": self.max_turn_rate, "tensor": self.tensor,
             "strategy": self.strategy, "phi1": self.phi1_mode, "seed": self.seed,
             "rate_hz": self.rate_hz, "fault": self.fault or None,
+            "fault_reason": None if self.fault_reason is None else self.fault_reason.value,
             "stop_cause": self.stop_cause or None,
         }
 
@@ -224,7 +230,8 @@ class CycleLog:
         self.invalid = 0
         self.failures = 0
         self.last_phase = str(Phase.IDLE)
-        self.last_invalid: str | None = None
+        self.last_invalid: InvalidReason | None = None
+        self.controller_fault = ""
         self.rows: dict[str, list] = {k: [] for k in ("t", "pose", "phase", "valid", "tt",
                                                       "te", "nin", "trust", "deg", "diag")}
 
@@ -247,10 +254,9 @@ class CycleLog:
         if out is not None:
             if not out.valid:
                 self.invalid += 1
-                self.last_invalid = next((str(k)[len("invalid_"):] for k in diag
-                                          if str(k).startswith("invalid_")), "unknown")
-            else:
-                self.last_invalid = None
+            self.last_invalid = out.invalid_reason
+            if out.fault:
+                self.controller_fault = out.fault
             if self.switch_time is None and _number(diag.get("law")) == LAW_CODES["bounded"]:
                 self.switch_time = res.t - (self.t_bootstrap or 0.0)
         if self.keep_trace:
@@ -340,7 +346,8 @@ def _summary(cfg: Tt1dConfig, sim: SimulationConfig, c1, log: CycleLog, result: 
         estimate_failures=log.failures, tensor=cfg.transport.tensor,
         strategy=cfg.controller.strategy, phi1_mode=cfg.controller.phi1_mode,
         seed=int(cfg.transport.seed), rate_hz=cfg.loop.rate_hz, result=result.result,
-        fault=result.fault or "", stop_cause=result.stop_cause or "",
+        fault=result.fault or "", fault_reason=result.fault_reason,
+        controller_fault=log.controller_fault, stop_cause=result.stop_cause or "",
         max_speed=float(np.max(np.abs(v))) if v.size else 0.0,
         max_turn_rate=float(np.max(np.abs(w))) if w.size else 0.0,
         last_phase=log.last_phase, last_invalid=log.last_invalid,

@@ -19,6 +19,7 @@ from firmware_py.app.campaign.outcome import RunError, RunTimeout, failed_row, o
 from firmware_py.app.closed_loop import SimulationConfig, simulate
 from firmware_py.app.config import Tt1dConfig, merged, validate_config
 from firmware_py.app.simulate import flag_overrides
+from firmware_py.core.reasons import FaultReason, InvalidReason
 
 
 def start_pose(p: dict) -> tuple[float, float, float]:
@@ -40,8 +41,8 @@ def run_config(settings: dict, p: dict) -> Tt1dConfig:
                            "<campaign run>")
 
 
-def _detail(invalid: str | None, invalid_cycles: int, estimate_failures: int) -> str:
-    parts = [f"last output invalid: {invalid}"] if invalid else []
+def _detail(invalid: InvalidReason | None, invalid_cycles: int, estimate_failures: int) -> str:
+    parts = [f"last output invalid: {invalid.value}"] if invalid is not None else []
     parts.append(f"invalid cycles {invalid_cycles}, estimate failures {estimate_failures}")
     return f" ({'; '.join(parts)})"
 
@@ -59,13 +60,18 @@ def run_offline(settings: dict, p: dict, clock: Callable[[], float]) -> dict:
         raise RunError("start", f"{type(exc).__name__}: {exc}") from exc
     if r.result == "error":
         raise RunError(r.last_phase, r.fault or "internal error")
+    fault = None
+    if r.fault_reason is FaultReason.CONTROLLER_FAULT:
+        fault = r.controller_fault       # "<phase>: <why>", the controller's own words
+    elif r.fault:
+        fault = f"{r.last_phase}: {r.fault}"
     if r.result == "stopped" and r.stop_cause:
         raise RunTimeout(limit, r.last_phase, r.duration_s)
     d = r.to_dict()
     x, z, phi_deg = d["final"]["x"], d["final"]["z"], d["final"]["phi_deg"]
     tol_m, tol_deg = sim.success_position_m, sim.success_heading_deg
     phase = "done" if r.done else r.last_phase
-    failure = None if r.success else r.fault or outcome_failure(
+    failure = None if r.success else fault or outcome_failure(
         r.done, phase, r.duration_s, (x, z, phi_deg),
         position_ok=max(abs(x), abs(z)) <= tol_m, heading_ok=abs(phi_deg) <= tol_deg,
         tol_m=tol_m, tol_deg=tol_deg,
