@@ -107,15 +107,36 @@ def test_the_old_bootstrap_still_stalls_at_the_first_start():
 
 @pytest.mark.parametrize("pose", FAR_RADIAL)
 def test_far_radial_starts_home_with_the_dogleg(pose):
-    """One frame per reference view and the seed they faulted with: a 40 s straight
-    bootstrap faults; today's (a 90 deg dogleg after 28 s, at most 90 s) homes within
-    2 cm and 0.3 deg."""
-    old = campaign_run("paper-catchment", pose, reference_frames=ONE_FRAME,
-                       bootstrap_dogleg_after=None, bootstrap_max_duration=40.0)
-    assert old["failure"].startswith("bootstrap: no trustworthy estimate after 40.0 s")
-    row = campaign_run("paper-catchment", pose, reference_frames=ONE_FRAME)
+    """The two far starts heading away from the target that stalled the twin's 40 s
+    straight bootstrap (one frame per reference view, seed 0) home within 2 cm and
+    0.3 deg with today's bootstrap as the campaign runs it. Through the firmware loop
+    the straight 0.2 m/s bootstrap no longer stalls at them (nor at any of 56 starts
+    21-25 m out heading away), so the dogleg's turn is pinned on its own below."""
+    row = campaign_run("paper-catchment", pose)
     assert row["done"] and row["failure"] is None, row["failure"]
     assert row["position_error_m"] <= 0.02 and row["heading_error_deg"] <= 0.3
+
+
+def test_an_untrusted_bootstrap_turns_90_degrees_after_the_dogleg_time():
+    """Through the loop, on the true pose: a bootstrap still untrusted after
+    `bootstrap_dogleg_after` (the slow bootstrap never gains the baseline) turns in
+    place by 90 deg, in its arc's sense, then drives straight on; without the dogleg
+    it keeps its heading."""
+    def heading_change(**controller):
+        settings, p = campaign_settings("paper-catchment", STALL,
+                                        reference_frames=ONE_FRAME, **controller)
+        r = simulate(run_config(settings, p), SimulationConfig(duration_s=45.0), trace=True)
+        tr, boot = r.trace, r.trace.phase.index("bootstrap")
+        at = {s: int(np.searchsorted(tr.t, tr.t[boot] + s)) for s in (27.0, 39.0)}
+        turned = tr.pose[at[39.0], 2] - tr.pose[at[27.0], 2]
+        straight = np.hypot(*(tr.pose[at[39.0], :2] - tr.pose[at[39.0] - 20, :2]))
+        return math.degrees(turned), straight
+
+    turned, straight = heading_change(**{**SLOW_BOOTSTRAP, "bootstrap_dogleg_after": 28.0})
+    assert turned == pytest.approx(90.0, abs=3.0)     # +0.05 rad/s arc sense: left
+    assert straight == pytest.approx(20 * 0.02 / 20.0, rel=0.05)   # 1 s at 0.02 m/s
+    turned, _ = heading_change(**SLOW_BOOTSTRAP)
+    assert abs(turned) < 1e-9
 
 
 def test_a_slow_room_bootstrap_at_half_a_degree_gets_40_s():
