@@ -318,3 +318,30 @@ def test_sensor_source_rate_and_latency():
     assert [s for _, s in got] == [0.125 * k for k in range(10)]
     with pytest.raises(ValueError):
         SensorBearingSource(Sensor(), lambda: (0, 0, 0), clock, rate_hz=0.0)
+
+
+def test_only_real_time_clocks_freeze_the_garbage_collector(monkeypatch):
+    """A run on virtual time skips the collector's full pass and freeze (no deadline to
+    miss; they cost tens of ms per simulated run); real-time clocks keep them."""
+    import gc
+
+    from firmware_py.core.clock import MonotonicClock, ScaledClock, SimClock
+    from firmware_py.runtime.timing import run_on_deadlines
+
+    assert SimClock.realtime is False
+    assert MonotonicClock.realtime is True and ScaledClock.realtime is True
+    calls = []
+    monkeypatch.setattr(gc, "freeze", lambda: calls.append("freeze"))
+    monkeypatch.setattr(gc, "unfreeze", lambda: calls.append("unfreeze"))
+    monkeypatch.setattr(gc, "collect", lambda *a: calls.append("collect") or 0)
+    for clock, want in ((SimClock(), []), (MonotonicClock(), ["collect", "freeze", "unfreeze"])):
+        calls.clear()
+        left = [3]
+
+        def more():
+            left[0] -= 1
+            return left[0] >= 0
+
+        run_on_deadlines(clock, clock.now(), 1e-4, lambda now, deadline: False, more,
+                         lambda counted, missed: None)
+        assert calls == want

@@ -1,10 +1,12 @@
 """Clocks for the firmware loop, injected so that the loop is exact in tests.
 
-A clock has two methods:
+A clock has two methods and says what its time is:
 
 * ``now() -> float``: monotonic time, s (never goes backwards);
 * ``sleep_until(deadline: float) -> None``: return at (or as soon as possible after)
-  the absolute time ``deadline``, s; returns at once if it has passed.
+  the absolute time ``deadline``, s; returns at once if it has passed;
+* ``realtime``: True when its time passes with the wall (a deadline can be missed, so
+  the loop keeps the garbage collector out of its cycles), False for virtual time.
 
 Three implementations:
 
@@ -64,6 +66,8 @@ TimeScale = Annotated[float, AfterValidator(check_time_scale)]
 class Clock(Protocol):
     """What the loop needs from a clock (times in s)."""
 
+    realtime: bool
+
     def now(self) -> float: ...
 
     def sleep_until(self, deadline: float) -> None: ...
@@ -94,6 +98,8 @@ class SimClock:
     """Simulated time, s. ``sleep_until`` jumps to the deadline (never backwards);
     ``advance(dt)`` models time spent computing (e.g. a slow cycle in a test)."""
 
+    realtime = False
+
     def __init__(self, start: float = 0.0):
         if not math.isfinite(start):
             raise ValueError(f"start must be finite, got {start!r}")
@@ -116,6 +122,8 @@ class ScaledClock:
     """Real time scaled by ``scale`` (`check_time_scale`): ``now()`` advances ``scale`` s
     per wall second and equals ``start`` (s) at the monotonic instant ``origin`` (s;
     default: construction). ``start == origin`` at scale 1 is ``time.monotonic`` itself."""
+
+    realtime = True
 
     def __init__(self, scale: float = 1.0, start: float = 0.0, spin_s: float = 0.0,
                  origin: float | None = None):

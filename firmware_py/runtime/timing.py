@@ -73,9 +73,12 @@ def run_on_deadlines(clock: Clock, t0: float, period: float,
     """While ``more()``: sleep until the next deadline ``t0 + k * period`` (s) and call
     ``cycle(now, deadline)`` (-> whether the cycle counted itself as an overrun). A cycle
     that ended after the next deadline goes to ``late(counted, missed deadlines)``.
-    Garbage collection is frozen meanwhile (no collector pauses in a cycle)."""
-    gc.collect()
-    gc.freeze()
+    On a real-time clock garbage collection is frozen meanwhile (no collector pauses in
+    a cycle); virtual time (`Clock.realtime` False) has no deadline to miss and skips the
+    full collection that costs tens of ms per run."""
+    if clock.realtime:
+        gc.collect()
+        gc.freeze()
     try:
         k = 0
         while more():
@@ -87,4 +90,5 @@ def run_on_deadlines(clock: Clock, t0: float, period: float,
                 late(counted, nxt - (k + 1))
             k = nxt
     finally:
-        gc.unfreeze()
+        if clock.realtime:
+            gc.unfreeze()
