@@ -336,12 +336,8 @@ def test_only_real_time_clocks_freeze_the_garbage_collector(monkeypatch):
     monkeypatch.setattr(gc, "collect", lambda *a: calls.append("collect") or 0)
     for clock, want in ((SimClock(), []), (MonotonicClock(), ["collect", "freeze", "unfreeze"])):
         calls.clear()
-        left = [3]
-
-        def more():
-            left[0] -= 1
-            return left[0] >= 0
-
-        run_on_deadlines(clock, clock.now(), 1e-4, lambda now, deadline: False, more,
+        cycles = iter(range(3))
+        run_on_deadlines(clock, clock.now(), 1e-4, lambda now, deadline: False,
+                         lambda cycles=cycles: next(cycles, None) is not None,
                          lambda counted, missed: None)
         assert calls == want

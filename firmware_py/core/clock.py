@@ -77,6 +77,8 @@ class MonotonicClock:
     """The real monotonic clock (s). ``spin_s`` (s, >= 0): the last part of every sleep
     is a busy-wait of at most this long, which trades a little CPU for lower jitter."""
 
+    realtime = True
+
     def __init__(self, spin_s: float = 0.0):
         if not (isinstance(spin_s, (int, float)) and math.isfinite(spin_s) and spin_s >= 0):
             raise ValueError(f"spin_s must be a finite number >= 0, got {spin_s!r}")
