@@ -121,6 +121,6 @@ def _pose(pose) -> np.ndarray:
         p = np.asarray(pose, dtype=float).reshape(3)
     except (TypeError, ValueError):
         raise ValueError(f"pose must be three numbers (x, z, phi), got {pose!r}") from None
-    if not np.all(np.isfinite(p)):
+    if not np.isfinite(p).all():
         raise ValueError(f"pose must be finite, got {pose!r}")
     return p

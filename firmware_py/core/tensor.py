@@ -319,7 +319,7 @@ def normalize(T, previous=None) -> np.ndarray:
     of T is kept (fix it first with `tensor_pose.orient` or a metric tensor).
     Raises `TensorError` if T is not finite or T_N vanishes."""
     t = np.asarray(T, dtype=float).reshape(2, 2, 2)
-    if not np.all(np.isfinite(t)):
+    if not np.isfinite(t).all():
         raise TensorError("tensor has non-finite elements")
     tn = math.hypot(t[0, 1, 0], t[1, 0, 1])
     if not tn > 1e-9 * max(float(np.abs(t).max()), 1e-300):

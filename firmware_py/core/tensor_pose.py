@@ -91,9 +91,9 @@ def _checked(T) -> np.ndarray:
     if t.size != 8:
         raise TensorError(f"a 1D trifocal tensor has 8 elements, got {t.size}")
     t = t.reshape(8)
-    if not np.all(np.isfinite(t)):
+    if not np.isfinite(t).all():
         raise TensorError("tensor has non-finite elements")
-    if not np.any(t):
+    if not t.any():
         raise TensorError("tensor is zero")
     return t
 
