@@ -260,7 +260,8 @@ def test_a_run_stuck_in_the_bootstrap_says_why():
     assert not row["done"] and row["final_phase"] == "bootstrap"
     assert re.fullmatch(r"bootstrap: no trustworthy estimate after 1\.0 s / 0\.\d\d m "
                         r"travelled \(bounds 1 s, 0\.\d+ m\)", row["failure"]), row["failure"]
-    assert row["duration_s"] == pytest.approx(1.0, abs=0.2)
+    # arming first (3 polls and 10 frames of the room preset's 30 Hz loop), then 1 s
+    assert row["duration_s"] == pytest.approx(13 / 30.0 + 1.0, abs=0.2)
 
 
 def test_a_run_done_outside_the_tolerances_says_by_how_much():

@@ -22,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import yaml
 from mcap.reader import make_reader
 
 from firmware_py.app.cli import main as cli_main
@@ -340,7 +341,9 @@ def test_simulate_record_writes_a_run_record_with_truth_and_bearings(tmp_path, c
     assert counts["/tt1d/scene"] >= 1 and counts["/tt1d/phase"] == len(phases) >= 1
     assert phases[0]["source"] == "idle"
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["cycles"] == rows and summary["simulation"]["seed"] == 0
+    assert summary["cycles"] == rows and summary["result"] == "stopped"   # the 8 s limit
+    config = yaml.safe_load((run_dir / "config.yaml").read_text())
+    assert config["transport"]["kind"] == "sim" and config["transport"]["seed"] == 0
     mcap_cols, _ = read_mcap_telemetry(run_dir)
     np.testing.assert_array_equal(mcap_cols["T112"], read_telemetry(run_dir)["T112"])
 
