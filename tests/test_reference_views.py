@@ -80,6 +80,24 @@ def test_a_transient_wrong_match_among_noisy_bearings_is_dropped():
     assert abs(view.bearings[4] - clean.bearings[4]) < 0.01   # the plain mean moves 0.05
 
 
+def test_scattered_wrong_matches_in_most_frames_of_an_id_do_not_move_it():
+    """A camera whose wrong matches change from frame to frame (40 % of the matches): an
+    id wrong in 6 of its 10 frames, each time elsewhere, still averages to its 4 right
+    bearings (a median breaks at half; the densest cluster does not)."""
+    rng = np.random.default_rng(5)
+    truth = np.linspace(-2.5, 2.5, 30)
+    frames = _frames(truth, 10, rng)
+    wrong = np.array([0.7, -2.1, 1.6, 3.0, -0.4, 2.4])      # rad, scattered
+    for j, value in zip(range(6), wrong, strict=True):
+        b = frames[j].bearings.copy()
+        b[7] = value
+        frames[j] = BearingFrame.create(frames[j].ids, b, frames[j].stamp, frames[j].seq)
+    view = average_frames(frames)
+    assert abs(view.bearings[7] - truth[7]) < 4 * SIGMA / math.sqrt(4)
+    others = np.delete(np.arange(30), 7)
+    assert np.max(np.abs(_error(view, truth)[others])) < 4 * SIGMA
+
+
 def test_a_persistent_wrong_match_is_kept():
     truth = np.linspace(-2.0, 2.0, 20)
     frames = _frames(truth, 10, np.random.default_rng(4))

@@ -58,14 +58,15 @@ def average_frames(frames: Sequence[BearingFrame], min_fraction: float = 0.5) ->
     """One reference view from frames of a still camera: per feature id, a robust
     circular centre of its bearings (rad).
 
-    The centre is the circular median of the id's bearings (the sample with the least sum
-    of angular distances to the others); bearings farther from it than `OUTLIER_SIGMAS`
-    robust standard deviations (1.4826 x their median absolute deviation) are dropped,
-    and the result is the median plus the mean of the remaining deviations (a circular
-    mean about the median). A wrong match present in fewer than half of an id's frames
-    does not move the median and is dropped (unless it lies within the spread of the
-    right ones); one present in most frames is the id's bearing (a persistent wrong
-    match stays wrong: the estimator's RANSAC has to reject it). Ids seen in fewer than
+    The window is `OUTLIER_SIGMAS` robust standard deviations of the noise, pooled over
+    the ids (1.4826 x the median over ids of their median absolute deviation about their
+    circular median). An id's centre is its sample with the most others within the
+    window (ties: the least sum of angular distances, the circular median); bearings
+    farther than the window from it are dropped, and the result is the centre plus the
+    mean of the remaining deviations (a circular mean about the centre). Wrong matches
+    that change from frame to frame (scattered) do not move it even in more than half of
+    an id's frames; one that persists in most frames is the id's bearing (a persistent
+    wrong match stays wrong: the estimator's RANSAC has to reject it). Ids seen in fewer than
     ``min_fraction`` of the frames are left out; ids ascend in the result, whose stamp (s)
     and seq are those of the newest frame (largest stamp). One frame gives itself back.
 
@@ -102,16 +103,29 @@ def average_frames(frames: Sequence[BearingFrame], min_fraction: float = 0.5) ->
     ids, table, seen = ids[rows], table[rows], seen[rows]
     # circular median: the sample with the least sum of angular distances to the others
     dist = np.abs(wrap_array(table[:, :, None] - table[:, None, :]))     # (n, K, K)
-    cost = np.where(seen[:, None, :], dist, 0.0).sum(axis=2)
+    dist = np.where(seen[:, None, :] & seen[:, :, None], dist, np.inf)
+    cost = np.where(np.isfinite(dist), dist, 0.0).sum(axis=2)
     cost[~seen] = np.inf
     rows = np.arange(ids.size)
-    median = table[rows, np.argmin(cost, axis=1)] if ids.size else np.zeros(0)
+    if ids.size == 0:
+        return BearingFrame.create(ids, np.zeros(0), checked[newest].stamp, checked[newest].seq)
+    median = table[rows, np.argmin(cost, axis=1)]
     dev = np.where(seen, wrap_array(table - median[:, None]), np.nan)
-    mad = np.nanmedian(np.abs(dev), axis=1) if ids.size else np.zeros(0)
-    keep = seen & (np.abs(np.nan_to_num(dev)) <= OUTLIER_SIGMAS * 1.4826 * mad[:, None])
+    mad = np.nanmedian(np.abs(dev), axis=1)
+    # the window: OUTLIER_SIGMAS robust sigmas of the noise, pooled over the ids (the
+    # median of their MADs: ids whose median a wrong match moved are a minority); the
+    # centre is the sample with the most others inside it (then the least cost), so
+    # wrong matches in half or more of an id's frames, scattered, do not move it
+    window = OUTLIER_SIGMAS * 1.4826 * float(np.median(mad))
+    crowd = (dist <= window).sum(axis=2).astype(float)
+    crowd[~seen] = -1.0
+    best = crowd == crowd.max(axis=1, keepdims=True)
+    centre = table[rows, np.argmin(np.where(best, cost, np.inf), axis=1)]
+    dev = np.where(seen, wrap_array(table - centre[:, None]), np.nan)
+    keep = seen & (np.abs(np.nan_to_num(dev)) <= window)
     mean_dev = np.where(keep, np.nan_to_num(dev), 0.0).sum(axis=1) / keep.sum(axis=1)
     out = checked[newest]
-    return BearingFrame.create(ids, median + mean_dev, out.stamp, out.seq)
+    return BearingFrame.create(ids, centre + mean_dev, out.stamp, out.seq)
 
 
 @functools.cache
