@@ -280,3 +280,40 @@ def test_assess_unit_cases():
     assert sup.fault is None
     with pytest.raises(ValueError):
         Supervisor(max_frame_age=0.0)
+
+
+def test_a_hold_ends_by_the_measure_that_started_it():
+    """Held on an unusable stretch longer than estimate_timeout, the run resumes after
+    hold_recovery_time of usable estimates with gaps shorter than estimate_timeout (an
+    estimator failing every other frame runs while it is running: it must not stay held);
+    a gap longer than estimate_timeout restarts the recovery."""
+    rig = running_rig(supervisor=SupervisorConfig(estimate_timeout=0.3, min_inliers=8,
+                                                  hold_recovery_time=0.5))
+    rig.estimator.inliers = 6
+    rig.until(Phase.HOLD, max_cycles=40)
+    # every other frame usable: gaps of one cycle, far under estimate_timeout
+    held, resumed = 0, None
+    for k in range(60):
+        rig.estimator.inliers = None if k % 2 == 0 else 6
+        res = rig.step()
+        if res.phase is Phase.HOLD:
+            held += 1
+        else:
+            resumed = res
+            break
+    assert resumed is not None and resumed.phase is Phase.POSITION
+    assert rig.estimator.inliers is None                  # it resumed on a usable one
+    assert 0.5 <= held * rig.loop.period <= 0.5 + 3 * rig.loop.period
+    # back in hold; a gap longer than estimate_timeout inside the recovery restarts it
+    rig.estimator.inliers = 6
+    rig.until(Phase.HOLD, max_cycles=40)
+    t0 = rig.clock.now()
+    rig.estimator.inliers = None
+    for _ in range(3):                                       # 0.3 s usable (10 Hz)
+        assert rig.step().phase is Phase.HOLD
+    rig.estimator.inliers = 6
+    for _ in range(6):                                       # a 0.6 s gap
+        assert rig.step().phase is Phase.HOLD
+    rig.estimator.inliers = None
+    res = rig.until(Phase.POSITION, max_cycles=40)
+    assert res.t - t0 >= 0.3 + 0.6 + 0.5 - 1e-9             # recovery started over

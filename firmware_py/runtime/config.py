@@ -47,7 +47,8 @@ class SupervisorConfig(BaseModel):
     arm_timeout:        fault when the base is not ready this long after the start.
     max_run_time:       fault when the run lasts longer (None: no limit).
     max_hold_time:      fault when a hold lasts longer (None: hold forever).
-    hold_recovery_time: frames fresh and estimate usable this long ends a hold.
+    hold_recovery_time: frames fresh and no unusable stretch over estimate_timeout this
+                        long since a usable estimate ends a hold (on a usable one).
     estop_file:         e-stop while this file exists (None: no file input).
     """
 

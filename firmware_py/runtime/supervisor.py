@@ -50,8 +50,10 @@ bad estimate              hold   NO_ESTIMATE,            no estimate, fewer than
                                                          for longer than ``estimate_timeout``
 ========================  =====  ======================  =================================
 
-A hold ends (the run resumes) once frames are fresh and the estimate is usable
-continuously for ``hold_recovery_time``.
+A hold ends (the run resumes) on a usable estimate once, for ``hold_recovery_time``
+since a first usable estimate, frames stayed fresh and no unusable stretch lasted longer
+than ``estimate_timeout``: the measure that starts a hold also ends it (an estimator
+that fails one frame in two runs; one that fails a second on end holds).
 """
 
 from __future__ import annotations
@@ -200,10 +202,13 @@ class Supervisor:
             self._bad_since = None
         elif self._bad_since is None:
             self._bad_since = now
-        if fresh and usable:
-            self._good_since = now if self._good_since is None else self._good_since
-        else:
+        # recovery is judged by the measure that holds: fresh frames and no unusable
+        # stretch longer than estimate_timeout (shorter gaps, as while running, do not
+        # restart it)
+        if not fresh or (not usable and now - self._bad_since > cfg.estimate_timeout):
             self._good_since = None
+        elif usable and self._good_since is None:
+            self._good_since = now
 
         if phase is Phase.HOLD:
             if self._hold_since is None:
@@ -213,7 +218,8 @@ class Supervisor:
                                  f"hold lasted more than max_hold_time {cfg.max_hold_time:g} s")
             if resume_phase is None:
                 return Verdict("hold", "cannot resume", HoldReason.NO_RESUME_PHASE)
-            if self._good_since is not None and now - self._good_since >= cfg.hold_recovery_time:
+            if (usable and self._good_since is not None
+                    and now - self._good_since >= cfg.hold_recovery_time):
                 self._hold_since = None
                 return RUN
             return Verdict("hold", "waiting for fresh frames and a usable estimate",
