@@ -62,7 +62,9 @@ def average_frames(frames: Sequence[BearingFrame], min_fraction: float = 0.5) ->
     the ids (1.4826 x the median over ids of their median absolute deviation about their
     circular median). An id's centre is its sample with the most others within the
     window (ties: the least sum of angular distances, the circular median); bearings
-    farther than the window from it are dropped, and the result is the centre plus the
+    farther than the window from it are dropped, the window is taken again from the
+    deviations kept (tighter where many frames were wrong) and applied once more, and the
+    result is the centre plus the
     mean of the remaining deviations (a circular mean about the centre). Wrong matches
     that change from frame to frame (scattered) do not move it even in more than half of
     an id's frames; one that persists in most frames is the id's bearing (a persistent
@@ -123,6 +125,13 @@ def average_frames(frames: Sequence[BearingFrame], min_fraction: float = 0.5) ->
     centre = table[rows, np.argmin(np.where(best, cost, np.inf), axis=1)]
     dev = np.where(seen, wrap_array(table - centre[:, None]), np.nan)
     keep = seen & (np.abs(np.nan_to_num(dev)) <= window)
+    # the window again from the kept deviations only (the first, from every sample, is
+    # wide where many frames are wrong)
+    kept_mad = np.nanmedian(np.where(keep, np.abs(dev), np.nan), axis=1)
+    window = min(window, OUTLIER_SIGMAS * 1.4826 * float(np.median(kept_mad)))
+    keep &= np.abs(np.nan_to_num(dev)) <= window
+    keep[rows, np.argmin(np.where(seen, np.abs(np.nan_to_num(dev, nan=np.inf)), np.inf),
+                         axis=1)] = True
     mean_dev = np.where(keep, np.nan_to_num(dev), 0.0).sum(axis=1) / keep.sum(axis=1)
     out = checked[newest]
     return BearingFrame.create(ids, centre + mean_dev, out.stamp, out.seq)
