@@ -234,3 +234,42 @@ def test_two_dimensional_bearings_are_rejected_in_the_resection_stage_too():
         est(th1.reshape(10, 10), th2.reshape(10, 10), th3.reshape(10, 10))
     with pytest.raises(TensorError):
         est(th1, ["a"] * th2.size, th3)
+
+
+def test_a_latch_that_no_frame_resects_is_dropped_after_rebaseline_after_failures():
+    """Resections that keep failing (too few inliers: here frames of random bearings, as a
+    wrong latch gives) drop the initial view's geometry after `rebaseline_after`
+    consecutive failures: the baseline stage starts again. A frame that resects in
+    between restarts the count; bad input is not a failed resection."""
+    v = Views()
+    est = OnlineEstimator(EstimationConfig(rebaseline_after=5), np.random.default_rng(1))
+    for pose in along(C1, np.arange(0.0, 0.3, 0.01)):
+        est(*v.at(pose))
+    assert est.stage == "resection"
+    good = v.at(along(C1, [0.3])[0])
+    rng = np.random.default_rng(9)
+
+    def garbage():
+        return good[0], rng.uniform(-math.pi, math.pi, good[1].size), good[2]
+
+    for _ in range(4):
+        with pytest.raises(TensorError, match="inliers"):
+            est(*garbage())
+    assert est(*good).method == "resection"            # resects: the count restarts
+    for _ in range(4):
+        with pytest.raises(TensorError):
+            est(*garbage())
+        with pytest.raises(TensorError):
+            est(good[0], good[1][:-1], good[2])          # bad input: not counted
+    assert est.stage == "resection" and est.rebaselines == 0
+    with pytest.raises(TensorError):
+        est(*garbage())
+    assert est.stage == "baseline" and est.rebaselines == 1 and est.pose1 is None
+    assert not est(*good).trustworthy                   # a new baseline window from here
+    never = OnlineEstimator(EstimationConfig(rebaseline_after=None), np.random.default_rng(1))
+    for pose in along(C1, np.arange(0.0, 0.3, 0.01)):
+        never(*v.at(pose))
+    for _ in range(40):
+        with pytest.raises(TensorError):
+            never(*garbage())
+    assert never.stage == "resection"

@@ -208,6 +208,10 @@ class EstimationConfig(BaseModel):
     keyframe_spacing: float = Field(0.1, gt=0.0)
     """A frame becomes a keyframe this far (units of the initial distance) from the initial
     view and every kept keyframe."""
+    rebaseline_after: int | None = Field(30, ge=1, le=100_000)
+    """Consecutive frames whose resection fails (too few inliers) after which the initial
+    view's geometry is dropped and the baseline stage starts again from the frames then
+    (a wrong latch leaves too few inliers for good); None: never."""
     max_triplets: int = Field(512, ge=8, le=100_000)
     """Triplets per frame the estimator's scratch buffers are sized for at construction; a
     larger frame grows them once (one allocation in that cycle)."""

@@ -177,6 +177,8 @@ class OnlineEstimator:
         self._latched: tuple[float, float] = (0.0, math.inf)  # phi1 and its sigma, rad
         self.keyframes: list[tuple[tuple[float, float], Keyframe]] = []  # (position, frame)
         self.refinements = 0
+        self.rebaselines = 0          # latches dropped after rebaseline_after failures
+        self._failed = 0              # consecutive failed resections
 
     @property
     def stage(self) -> str:
@@ -280,7 +282,16 @@ class OnlineEstimator:
     def _resect(self, theta1, theta2, theta3) -> TensorEstimate:
         c = self.config
         th = bearing_array(theta1, theta2, theta3)
-        r = self._resect_once(th)
+        try:
+            r = self._resect_once(th)
+        except TensorError:
+            self._failed += 1
+            if c.rebaseline_after is not None and self._failed >= c.rebaseline_after:
+                rebaselines = self.rebaselines + 1
+                self.reset()          # the latch is wrong: a new baseline from here on
+                self.rebaselines = rebaselines
+            raise
+        self._failed = 0
         if self._keyframe(r, th):                 # pose1 refined: this frame again with it
             r = self._resect_once(th)
         T = metric_tensor(self.pose1, r.pose)
