@@ -46,12 +46,18 @@ class BearingSensor:
 
     def visible(self, pose) -> np.ndarray:
         """Boolean mask of the landmarks within range of pose (x, z, phi)."""
-        d = np.hypot(self.world.points[:, 0] - float(pose[0]),
-                     self.world.points[:, 1] - float(pose[1]))
+        return self._offsets(pose)[2]
+
+    def _offsets(self, pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(dx, dz) of every landmark from pose (x, z, ...) (m) and the mask of those in
+        range: one pass over the world for the mask and the bearings."""
+        dx = self.world.points[:, 0] - float(pose[0])
+        dz = self.world.points[:, 1] - float(pose[1])
+        d = np.hypot(dx, dz)
         keep = d >= self.config.min_range
         if self.config.max_range is not None:
             keep &= d <= self.config.max_range
-        return keep & (d > 0.0)
+        return dx, dz, keep & (d > 0.0)
 
     def measure(self, pose, stamp: float = 0.0, *, outliers: bool = True) -> BearingFrame:
         """One frame from pose (x m, z m, phi rad) at time `stamp` (s).
@@ -61,11 +67,13 @@ class BearingSensor:
         """
         p = _pose(pose)
         cfg = self.config
-        keep = self.visible(p)
+        dx, dz, keep = self._offsets(p)
         if cfg.dropout_ratio > 0.0:
             keep &= self.rng.random(keep.size) >= cfg.dropout_ratio
         ids = self.world.ids[keep]
-        theta = self._noisy(bearings_of_points(p, self.world.points[keep]))
+        dx, dz = dx[keep], dz[keep]
+        s, c = np.sin(float(p[2])), np.cos(float(p[2]))   # as `bearings_of_points`
+        theta = self._noisy(np.arctan2(c * dx + s * dz, -s * dx + c * dz))
         if outliers and cfg.outlier_ratio > 0.0:
             wrong = self.rng.random(theta.size) < cfg.outlier_ratio
             theta = np.where(wrong, self.rng.uniform(-np.pi, np.pi, theta.size), theta)
