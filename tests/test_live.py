@@ -41,6 +41,7 @@ from firmware_py.runtime.records import RunRecord, read_telemetry
 from firmware_py.runtime.telemetry_channels import TOPICS
 
 ROOT = Path(__file__).resolve().parents[1]
+PACE = 1000.0   # loop cycles per wall second in the stuck-client test (max loop.rate_hz)
 TIMEOUT = 10.0   # s for any one wait on the server
 
 
@@ -120,11 +121,18 @@ def test_a_client_that_never_reads_blocks_neither_the_record_nor_other_clients(s
         # ~17 MB of messages (the cycles after done are recorded too): far more than the
         # stuck client's socket buffers hold, so a server that waited for it would stall
         # the record's writer here
+        # at most PACE cycles per wall second, the fastest loop a configuration allows
+        # (loop.rate_hz <= 1000): the record's writer keeps up with any real-time loop,
+        # but an unpaced loop on virtual time outran it (6000 cycles in 3.2 s filled its
+        # queue whatever the clients did)
         loop, clock, n = built.loop, built.loop.clock, 6000
         t0 = time.monotonic()
-        for _ in range(n):
+        for k in range(n):
             loop.run_cycle(clock.now(), clock.now())
             clock.advance(loop.period)
+            ahead = t0 + k / PACE - time.monotonic()
+            if ahead > 0.0:
+                time.sleep(ahead)
         loop.finish()
         elapsed = time.monotonic() - t0
         deadline = time.monotonic() + TIMEOUT
