@@ -309,11 +309,10 @@ def simulate(cfg: Tt1dConfig, sim: SimulationConfig | None = None, *, trace: boo
                                              f"got {cfg.transport.kind!r}"])
     sim = sim or SimulationConfig()
     clock = SimClock()
-    x, z, phi_deg = cfg.transport.initial_pose
-    c1 = (float(x), float(z), math.radians(phi_deg))
-    period = 1.0 / cfg.loop.rate_hz
     transport = build_transport(cfg, clock)
-    log = CycleLog(transport.truth, c1, period, trace, wall_limit_s, wall_clock)
+    c1 = transport.truth()               # the start pose (x m, z m, phi rad)
+    log = CycleLog(transport.truth, c1, 1.0 / cfg.loop.rate_hz, trace, wall_limit_s,
+                   wall_clock)
     built = build_loop(cfg, clock=clock, transport=transport, record=record,
                        record_threaded=False, record_name=record_name,
                        config_dump=config_dump, observer=log)

@@ -50,35 +50,28 @@ def pose_arg(text: str) -> tuple[float, float, float]:
 
 
 # ------------------------------------------------------------------ configuration
-def flag_overrides(args) -> dict:
-    """The configuration keys the command-line flags set (absent flags: none)."""
+def flag_overrides(*, strategy=None, phi1=None, rate=None, initial=None, tensor=None,
+                   seed=None, noise_deg=None, outlier_ratio=None, dropout_ratio=None,
+                   landmarks=None) -> dict:
+    """The configuration keys the command-line flags set (None: the flag is absent).
+    ``initial`` is (x m, z m, phi rad) as `pose_arg` parses it, ``rate`` in Hz."""
     def given(**kv):
         return {k: v for k, v in kv.items() if v is not None}
 
-    out: dict = {}
-    controller = given(strategy=getattr(args, "strategy", None),
-                       phi1_mode=getattr(args, "phi1", None))
-    if controller:
-        out["controller"] = controller
-    rate = getattr(args, "rate", None)
-    if rate is not None:
-        out["loop"] = {"rate_hz": rate}
-    initial = getattr(args, "initial", None)
-    transport = given(tensor=getattr(args, "tensor", None), seed=getattr(args, "seed", None),
-                      frame_rate_hz=rate,
-                      initial_pose=None if initial is None else [
-                          initial[0], initial[1], math.degrees(initial[2])])
-    sensor = given(noise_deg=getattr(args, "noise_deg", None),
-                   outlier_ratio=getattr(args, "outlier_ratio", None),
-                   dropout_ratio=getattr(args, "dropout_ratio", None))
-    if sensor:
-        transport["sensor"] = sensor
-    landmarks = getattr(args, "landmarks", None)
-    if landmarks is not None:
-        transport["world"] = {"landmarks": landmarks}
-    if transport:
-        out["transport"] = transport
-    return out
+    pose = None if initial is None else [initial[0], initial[1], math.degrees(initial[2])]
+    sensor = given(noise_deg=noise_deg, outlier_ratio=outlier_ratio,
+                   dropout_ratio=dropout_ratio)
+    transport = given(tensor=tensor, seed=seed, frame_rate_hz=rate, initial_pose=pose,
+                      sensor=sensor or None,
+                      world=None if landmarks is None else {"landmarks": landmarks})
+    return given(controller=given(strategy=strategy, phi1_mode=phi1) or None,
+                 loop=None if rate is None else {"rate_hz": rate},
+                 transport=transport or None)
+
+
+#: The `tt1d simulate` flags that `flag_overrides` takes (argparse destinations).
+FLAGS = ("strategy", "phi1", "rate", "initial", "tensor", "seed", "noise_deg",
+         "outlier_ratio", "dropout_ratio", "landmarks")
 
 
 def configure(path: str | None, scale: str | None, overrides: dict,
@@ -168,7 +161,8 @@ def report_text(r: SimulationResult) -> str:
 
 def main(args) -> int:
     try:
-        cfg, sim = configure(args.config, args.scale, flag_overrides(args),
+        overrides = flag_overrides(**{name: getattr(args, name) for name in FLAGS})
+        cfg, sim = configure(args.config, args.scale, overrides,
                                    args.duration)
         for option, path in (("--plot", args.plot), ("--record", args.record)):
             if path:

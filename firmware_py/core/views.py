@@ -129,9 +129,7 @@ def average_frames(frames: Sequence[BearingFrame], min_fraction: float = 0.5) ->
     # wide where many frames are wrong)
     kept_mad = np.nanmedian(np.where(keep, np.abs(dev), np.nan), axis=1)
     window = min(window, OUTLIER_SIGMAS * 1.4826 * float(np.median(kept_mad)))
-    keep &= np.abs(np.nan_to_num(dev)) <= window
-    keep[rows, np.argmin(np.where(seen, np.abs(np.nan_to_num(dev, nan=np.inf)), np.inf),
-                         axis=1)] = True
+    keep &= np.abs(np.nan_to_num(dev)) <= window      # the centre stays (deviation 0)
     mean_dev = np.where(keep, np.nan_to_num(dev), 0.0).sum(axis=1) / keep.sum(axis=1)
     out = checked[newest]
     return BearingFrame.create(ids, centre + mean_dev, out.stamp, out.seq)

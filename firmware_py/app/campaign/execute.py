@@ -9,7 +9,6 @@ A run never raises: an exception or the wall-time limit is a failed run whose
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from collections.abc import Callable
@@ -27,17 +26,16 @@ def start_pose(p: dict) -> tuple[float, float, float]:
     return p["x0"], p["z0"], math.radians(p["phi0_deg"])
 
 
-def run_flags(p: dict) -> argparse.Namespace:
+def run_flags(p: dict) -> dict:
     """The run's axes as the `tt1d simulate` flags of `reproduce.simulate_argv`."""
-    return argparse.Namespace(initial=start_pose(p), noise_deg=p["noise_deg"],
-                              outlier_ratio=p["outlier_ratio"],
-                              dropout_ratio=p["dropout_ratio"], landmarks=p["landmarks"],
-                              seed=p["seed"])
+    return {"initial": start_pose(p), "noise_deg": p["noise_deg"],
+            "outlier_ratio": p["outlier_ratio"], "dropout_ratio": p["dropout_ratio"],
+            "landmarks": p["landmarks"], "seed": p["seed"]}
 
 
 def run_config(settings: dict, p: dict) -> Tt1dConfig:
     """The run's configuration: the campaign's with the run's axes laid on it."""
-    return validate_config(merged(settings["config"], flag_overrides(run_flags(p))),
+    return validate_config(merged(settings["config"], flag_overrides(**run_flags(p))),
                            "<campaign run>")
 
 
