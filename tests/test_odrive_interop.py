@@ -91,6 +91,25 @@ async def reach_state(drv: ODriveCAN, state: str, timeout: float = 5.0) -> int:
     raise TimeoutError(f"axis state {state} not reported within {timeout} s ({sent} requests)")
 
 
+async def request_encoder_estimates(drv: ODriveCAN) -> dict:
+    """odrive-can's ``get_encoder_estimates`` (an RTR request), made safe from a race in
+    the client (2.1.0): its message handler takes every frame with the requested ID as
+    the response, into a queue of one, until the request's ``finally`` clears the ID. The
+    node's 10 ms cyclic estimates share that ID, so when frames queue up behind a stalled
+    event loop (a loaded machine; CI hit it), the handler blocks on the full queue for
+    good: no heartbeat is read again and every state wait times out. The event loop is
+    stalled here on purpose (50 ms, five cyclic frames) so that the race happens on every
+    run; then the stale responses are taken out until the handler runs again."""
+    time.sleep(0.05)
+    answer = await drv.get_encoder_estimates()
+    for _ in range(3):
+        while not drv._response_queue.empty():
+            drv._response_queue.get_nowait()
+        await asyncio.sleep(0.02)
+    await asyncio.wait_for(drv.wait_for_heartbeat(), 2.0)
+    return answer
+
+
 async def drive_the_node_with_odrive_can(bus: can.BusABC) -> dict:
     cyclic = []
     drv = ODriveCAN(axis_id=0, can_bus=bus)
@@ -111,7 +130,7 @@ async def drive_the_node_with_odrive_can(bus: can.BusABC) -> dict:
             await asyncio.sleep(0.05)
         out["cyclic"] = cyclic[-1]
         out["cyclic_count"] = len(cyclic)
-        out["requested"] = await drv.get_encoder_estimates()
+        out["requested"] = await request_encoder_estimates(drv)
         out["requests"].append(await reach_state(drv, "IDLE"))
         out["idle_state"] = str(drv.axis_state)
         # closed loop again, then silence: the node's watchdog (0.5 s) disarms the axis
