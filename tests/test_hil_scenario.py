@@ -426,7 +426,7 @@ def test_readme_main_command_is_bare_tt1d_hil_on_the_embedded_default(tmp_path):
     commands = [ln.strip() for ln in section.splitlines() if ln.startswith("    ")]
     assert len(commands) == 2, commands
     assert commands[0].endswith("&& tt1d hil")
-    assert commands[1].endswith("&& python3 -m pytest -q")
+    assert commands[1].endswith("&& python3 -m pytest -q -n 2 --dist worksteal")
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers())
     sc = build_scenario(parser.parse_args(["hil"]))
