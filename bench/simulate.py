@@ -11,8 +11,9 @@ Speed, in this process after the compiled estimation kernels are loaded
 * campaign throughput: the first ``--campaign-runs`` runs of the bundled paper-catchment
   campaign, one after the other through `execute.run_task` (one worker, no Dask; goal:
   >= 4000 runs/h per worker);
-and in fresh processes (the interpreter start, imports and the kernels' cache load
-included; the numba cache warm after one untimed run):
+and in fresh processes (the interpreter start, imports, the kernels' cache load and the exit
+included; the numba cache warm after one untimed run, the project's bytecode compiled as a
+wheel install leaves it: `compile_bytecode`):
 * `tt1d simulate --tensor bearings` (goal: >= 100x real time);
 * `tt1d check-config` (goal: <= 0.3 s; it must not import numba: checked).
 Acceptance (issue 3): paper/metric 4 poses x phi1 {known, zero} (<= 2 cm, 0.5 deg);
@@ -96,21 +97,37 @@ def campaign_speed(n: int) -> dict:
             "goal_met": bool(rate >= CAMPAIGN_GOAL)}
 
 
-def process_speed(repeats: int = 3) -> dict:
+def compile_bytecode() -> None:
+    """Byte-compile the project's packages, as installing its wheel does (pip compiles
+    every module). Without it an editable checkout under ``PYTHONDONTWRITEBYTECODE`` (set
+    on this machine) compiles each module from source in every process: 0.2 s more."""
+    import compileall
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for package in ("firmware_py", "drivers", "hil_sim"):
+        compileall.compile_dir(os.path.join(root, package), quiet=1)
+
+
+def process_speed(repeats: int = 5) -> dict:
     """`tt1d simulate` (the bearings run of `speed`) in fresh processes: simulated s per
-    wall s with the interpreter start, the imports and the kernels' cache load included
-    (best of `repeats`, after one untimed run that fills the cache)."""
+    wall s with the interpreter start, the imports, the kernels' cache load and the exit
+    included (best and median of `repeats`, the bytecode compiled as a wheel install
+    leaves it, after one untimed run that fills numba's cache)."""
+    compile_bytecode()
     cmd = [sys.executable, "-m", "firmware_py.app.cli", *CLI_RUN]
     subprocess.run(cmd, check=False, capture_output=True, timeout=900)
-    best, out = math.inf, None
+    walls, out = [], None
     for _ in range(repeats):
         t0 = time.perf_counter()
         p = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=900)
-        best = min(best, time.perf_counter() - t0)
+        walls.append(time.perf_counter() - t0)
         out = json.loads(p.stdout)
+    best = min(walls)
     ratio = out["duration_s"] / best
     return {"mode": "bearings (tt1d simulate, process)", "rate_hz": out["rate_hz"],
-            "simulated_s": out["duration_s"], "wall_s": best, "sim_s_per_wall_s": ratio,
+            "simulated_s": out["duration_s"], "wall_s": best,
+            "wall_s_median": float(np.median(walls)), "sim_s_per_wall_s": ratio,
+            "sim_s_per_wall_s_median": out["duration_s"] / float(np.median(walls)),
             "wall_s_for_160s": 160.0 / ratio, "goal": PROCESS_GOAL,
             "goal_met": bool(ratio >= PROCESS_GOAL)}
 
@@ -199,7 +216,8 @@ def main(argv=None) -> int:
               f"{s['sim_s_per_wall_s']:14.1f}{s['wall_s_for_160s']:18.3f}")
         if "goal" in s:
             print(f"  goal >= {s['goal']:g}x real time, start included: "
-                  f"{'met' if s['goal_met'] else 'NOT met'}")
+                  f"{'met' if s['goal_met'] else 'NOT met'} (best of the runs; median "
+                  f"{s['sim_s_per_wall_s_median']:.1f}x)")
     if "campaign" in result:
         c = result["campaign"]
         print(f"\npaper-catchment, first {c['runs']} runs on one worker: {c['wall_s']:.1f} s, "
