@@ -100,7 +100,7 @@ def campaign_speed(n: int) -> dict:
 def compile_bytecode() -> None:
     """Byte-compile the project's packages, as installing its wheel does (pip compiles
     every module). Without it an editable checkout under ``PYTHONDONTWRITEBYTECODE`` (set
-    on this machine) compiles each module from source in every process: 0.2 s more."""
+    on this machine) compiles each module from source in every process: 0.1 s more."""
     import compileall
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
