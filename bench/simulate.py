@@ -24,6 +24,7 @@ aligned/metric the 4 poses + 20 spread poses (<= 0.5 cm, 0.1 deg). The bearings 
 from __future__ import annotations
 
 import argparse
+import compileall
 import json
 import math
 import os
@@ -101,8 +102,6 @@ def compile_bytecode() -> None:
     """Byte-compile the project's packages, as installing its wheel does (pip compiles
     every module). Without it an editable checkout under ``PYTHONDONTWRITEBYTECODE`` (set
     on this machine) compiles each module from source in every process: 0.1 s more."""
-    import compileall
-
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     for package in ("firmware_py", "drivers", "hil_sim"):
         compileall.compile_dir(os.path.join(root, package), quiet=1)
@@ -122,12 +121,11 @@ def process_speed(repeats: int = 5) -> dict:
         p = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=900)
         walls.append(time.perf_counter() - t0)
         out = json.loads(p.stdout)
-    best = min(walls)
+    best, median = min(walls), float(np.median(walls))
     ratio = out["duration_s"] / best
     return {"mode": "bearings (tt1d simulate, process)", "rate_hz": out["rate_hz"],
-            "simulated_s": out["duration_s"], "wall_s": best,
-            "wall_s_median": float(np.median(walls)), "sim_s_per_wall_s": ratio,
-            "sim_s_per_wall_s_median": out["duration_s"] / float(np.median(walls)),
+            "simulated_s": out["duration_s"], "wall_s": best, "wall_s_median": median,
+            "sim_s_per_wall_s": ratio, "sim_s_per_wall_s_median": out["duration_s"] / median,
             "wall_s_for_160s": 160.0 / ratio, "goal": PROCESS_GOAL,
             "goal_met": bool(ratio >= PROCESS_GOAL)}
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import logging
 import subprocess
 import time
 from dataclasses import dataclass
@@ -41,9 +40,7 @@ class Result:
 @pytest.fixture
 def tt1d(capsys, monkeypatch):
     """Run ``tt1d ARGS`` in this process (`firmware_py.app.cli.main`); (Result, wall
-    s). The commands' logging set-up is undone afterwards."""
-    root = logging.getLogger()
-    handlers, level = list(root.handlers), root.level
+    s). The commands' logging set-up is undone afterwards (tests/conftest.py)."""
 
     def run(*args: str, cwd: Path | None = None) -> tuple[Result, float]:
         if cwd is not None:
@@ -57,12 +54,7 @@ def tt1d(capsys, monkeypatch):
         out, err = capsys.readouterr()
         return Result(code, out, err), time.monotonic() - t0
 
-    yield run
-    for h in list(root.handlers):
-        root.removeHandler(h)
-    for h in handlers:
-        root.addHandler(h)
-    root.setLevel(level)
+    return run
 
 
 @pytest.fixture

@@ -57,7 +57,7 @@ def console_main() -> int:
     """The console script (and ``python -m firmware_py.app.cli``): `main`, then the heap
     is frozen (`gc.freeze`) for the exit, so that the interpreter's last collections skip
     what the command built: numba's type system and compiled code are most of it, and
-    collecting them took 0.4 s of a 1.9 s ``tt1d simulate`` (0.04 s frozen). Every
+    collecting them took 0.35 s of a 1.9 s ``tt1d simulate`` (0.04 s frozen). Every
     command closes its own files, sockets and processes before it returns."""
     try:
         return main()
